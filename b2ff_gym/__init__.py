@@ -1,0 +1,42 @@
+"""b2ff_gym: real LIBERO tasks as Gymnasium envs, with one injected recoverable failure per episode.
+
+    import gymnasium as gym, b2ff_gym
+    env = gym.make("B2FFLibero-Goal-Inject-v0", obs_mode="state", action_chunk=10)
+
+Never imports torch or b2ff_policy. Paper Sec. 4.1, App. E.
+"""
+
+from __future__ import annotations
+
+import os
+
+# Headless rendering unless the user chose a backend; set before anything imports mujoco.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from gymnasium.envs.registration import register, registry  # noqa: E402
+
+from b2ff_gym.failures import FAILURE_BINS, FAILURE_TYPES  # noqa: E402
+from b2ff_gym.instances import load_instances  # noqa: E402
+from b2ff_gym.suites import SUITES  # noqa: E402
+
+__version__ = "0.1.0"
+__all__ = ["ENV_IDS", "FAILURE_BINS", "FAILURE_TYPES", "SUITES", "env_id", "load_instances"]
+
+
+def env_id(suite: str, inject: bool) -> str:
+    return f"B2FFLibero-{suite}{'-Inject' if inject else ''}-v0"
+
+
+# The one registration place: every suite, with and without injection. The episode limit is the
+# env's own `horizon` (sim steps, chunk-aware), so the spec carries no call-counting TimeLimit.
+ENV_IDS: list[str] = []
+for _suite in SUITES.values():
+    for _inject in (False, True):
+        _id = env_id(_suite.name, _inject)
+        ENV_IDS.append(_id)
+        if _id not in registry:
+            register(
+                id=_id,
+                entry_point="b2ff_gym.env:B2FFLiberoEnv",
+                kwargs={"suite": _suite.name, "inject": _inject, "horizon": _suite.max_episode_steps},
+            )

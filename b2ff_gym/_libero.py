@@ -1,0 +1,73 @@
+"""The only module that touches LIBERO / robosuite construction directly.
+
+Imports are lazy so that ``import b2ff_gym`` (registration, instance files) stays fast.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import io
+import os
+from typing import Any
+
+import numpy as np
+
+# Headless rendering: EGL unless the user chose another backend (must precede the mujoco import).
+os.environ.setdefault("MUJOCO_GL", "egl")
+if os.environ["MUJOCO_GL"] == "egl":
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+# Episode length is enforced by B2FFLiberoEnv in sim steps; robosuite's own horizon is set out of reach.
+_RAW_HORIZON = 1_000_000
+
+
+@functools.cache
+def _benchmark(libero_name: str) -> Any:
+    with contextlib.redirect_stdout(io.StringIO()):  # LIBERO prints its task-order banner
+        from libero.libero import benchmark
+
+        return benchmark.get_benchmark_dict()[libero_name]()
+
+
+def task_info(libero_name: str, task_id: int) -> dict[str, Any]:
+    """Name, instruction, BDDL path and number of init states of one LIBERO task."""
+    from libero.libero import get_libero_path
+
+    bench = _benchmark(libero_name)
+    task = bench.get_task(task_id)
+    return {
+        "name": task.name,
+        "instruction": task.language,
+        "bddl_file": os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file),
+        "n_init_states": len(bench.get_task_init_states(task_id)),
+    }
+
+
+@functools.lru_cache(maxsize=64)
+def init_states(libero_name: str, task_id: int) -> np.ndarray:
+    """(N, D) float64 LIBERO init states (flattened MuJoCo [time, qpos, qvel]) of one task."""
+    states = np.asarray(_benchmark(libero_name).get_task_init_states(task_id), dtype=np.float64)
+    states.setflags(write=False)
+    return states
+
+
+def make_raw_env(bddl_file: str, *, render: bool, camera_height: int = 128, camera_width: int = 128) -> Any:
+    """LIBERO's ControlEnv with no camera observables (we render ourselves, only when asked).
+
+    ``render=False`` creates no renderer at all (the fast path). ``hard_reset=False`` keeps the model
+    between resets (2-3 s -> 0.03 s).
+    """
+    from libero.libero.envs.env_wrapper import ControlEnv
+
+    return ControlEnv(
+        bddl_file_name=bddl_file,
+        use_camera_obs=False,
+        has_renderer=False,
+        has_offscreen_renderer=render,
+        camera_heights=camera_height,
+        camera_widths=camera_width,
+        hard_reset=False,
+        horizon=_RAW_HORIZON,
+        ignore_done=True,
+    )

@@ -1,0 +1,41 @@
+"""The ``b2ff`` command line (subcommands generated from frozen config dataclasses by tyro)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import tyro
+
+from b2ff_gym.demo import DemoConfig, run_demo
+
+
+@dataclass(frozen=True)
+class MakeInstancesConfig:
+    """Regenerate the committed held-out instance files (deterministic)."""
+
+    seed: int = 20261213  # must stay the committed INSTANCE_SEED for the shipped files
+
+
+def make_instances(cfg: MakeInstancesConfig) -> None:
+    from b2ff_gym.instances import write_instances
+
+    for path in write_instances(cfg.seed):
+        print(f"wrote {path}")
+
+
+def main() -> None:
+    cmd = tyro.extras.subcommand_cli_from_dict(
+        {
+            "demo": DemoConfig,
+            "make-instances": MakeInstancesConfig,
+        },
+        prog="b2ff",
+    )
+    if isinstance(cmd, DemoConfig):
+        run_demo(cmd)
+    elif isinstance(cmd, MakeInstancesConfig):
+        make_instances(cmd)
+
+
+if __name__ == "__main__":
+    main()

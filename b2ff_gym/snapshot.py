@@ -1,0 +1,99 @@
+"""Exact snapshot / restore of a running LIBERO (robosuite) episode.
+
+``set_init_state`` alone does not restore a mid-episode state: measured here, two branches from it
+diverged by up to 1.03. The future of a robosuite step also depends on the MuJoCo integration state
+(``mj_getState(mjSTATE_INTEGRATION)``: time, qpos, qvel, act, warm-start, ctrl, applied forces,
+mocap), the OSC controller's goal and cached kinematics, the gripper's current action, the robot's
+history buffers, the observables' sampling timers and the env timestep. We capture all of them as
+plain numpy data (picklable), so a restore followed by the same actions is bitwise identical.
+"""
+
+from __future__ import annotations
+
+import copy
+import numbers
+from dataclasses import dataclass, field
+from typing import Any
+
+import mujoco
+import numpy as np
+
+_STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+_OBSERVABLE_FIELDS = ("_time_since_last_sample", "_current_delay", "_current_observed_value", "_sampled")
+_ENV_FIELDS = ("timestep", "cur_time", "done")
+
+
+@dataclass(frozen=True)
+class SimSnapshot:
+    """Picklable state of one raw LIBERO env (no references to live objects)."""
+
+    mj_state: np.ndarray  # (mj_stateSize,) float64, mjSTATE_INTEGRATION
+    site_rgba: np.ndarray  # LIBERO toggles visualization sites (e.g. a lit burner) in the model
+    controller: dict[str, Any]
+    robot: dict[str, Any]
+    gripper_action: np.ndarray
+    observables: dict[str, tuple[Any, ...]]
+    env_fields: dict[str, Any]
+    extra: dict[str, Any] = field(default_factory=dict)  # owner's own bookkeeping (B2FFLiberoEnv)
+
+
+def _is_plain(value: Any) -> bool:
+    if value is None or isinstance(value, (np.ndarray, numbers.Number, bool, str)):
+        return True
+    # robosuite's Delta/RingBuffer hold only numpy arrays and ints
+    return type(value).__module__.startswith("robosuite.utils.buffers")
+
+
+def _plain_vars(obj: Any) -> dict[str, Any]:
+    return {k: copy.deepcopy(v) for k, v in vars(obj).items() if _is_plain(v)}
+
+
+def _set_vars(obj: Any, values: dict[str, Any]) -> None:
+    for k, v in values.items():
+        setattr(obj, k, copy.deepcopy(v))
+
+
+def capture(raw_env: Any) -> SimSnapshot:
+    """Snapshot of a LIBERO ``ControlEnv`` (its ``.env`` is the robosuite env)."""
+    env = raw_env.env
+    model, data = env.sim.model._model, env.sim.data._data
+    state = np.empty(mujoco.mj_stateSize(model, _STATE_SPEC), dtype=np.float64)
+    mujoco.mj_getState(model, data, state, _STATE_SPEC)
+    robot = env.robots[0]
+    return SimSnapshot(
+        mj_state=state,
+        site_rgba=model.site_rgba.copy(),
+        controller=_plain_vars(robot.controller),
+        robot=_plain_vars(robot),
+        gripper_action=np.array(robot.gripper.current_action, copy=True),
+        observables={
+            name: tuple(copy.deepcopy(getattr(obs, f)) for f in _OBSERVABLE_FIELDS)
+            for name, obs in env._observables.items()
+        },
+        env_fields={f: getattr(env, f) for f in _ENV_FIELDS},
+    )
+
+
+def restore(raw_env: Any, snap: SimSnapshot) -> None:
+    """Put ``raw_env`` back into exactly the state of ``snap`` (same task model required)."""
+    env = raw_env.env
+    model, data = env.sim.model._model, env.sim.data._data
+    if snap.mj_state.shape != (mujoco.mj_stateSize(model, _STATE_SPEC),):
+        raise ValueError("snapshot was taken on a different MuJoCo model (task)")
+    mujoco.mj_setState(model, data, snap.mj_state, _STATE_SPEC)
+    model.site_rgba[:] = snap.site_rgba
+    # Recompute kinematics for rendering, then set the state again: mj_forward re-normalises the
+    # free-joint quaternions in qpos and rewrites the solver warm-start, and either would make the
+    # restored branch differ from the original in the last bits.
+    mujoco.mj_forward(model, data)
+    mujoco.mj_setState(model, data, snap.mj_state, _STATE_SPEC)
+    robot = env.robots[0]
+    _set_vars(robot.controller, snap.controller)
+    _set_vars(robot, snap.robot)
+    robot.gripper.current_action = np.array(snap.gripper_action, copy=True)
+    for name, values in snap.observables.items():
+        obs = env._observables[name]
+        for f, v in zip(_OBSERVABLE_FIELDS, values, strict=True):
+            setattr(obs, f, copy.deepcopy(v))
+    for f, v in snap.env_fields.items():
+        setattr(env, f, v)

@@ -1,0 +1,251 @@
+"""Real-MuJoCo tests of B2FFLiberoEnv: API, determinism, chunking, injection, snapshot/restore."""
+
+from __future__ import annotations
+
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from b2ff_gym.failures import FAILURE_BINS
+from b2ff_gym.inject import tilt_deg
+from b2ff_gym.suites import NUM_SETTLE_STEPS, task_meta
+
+GOAL_INJECT = "B2FFLibero-Goal-Inject-v0"
+TASK = 1  # "put the bowl on the stove": a movable goal object
+
+
+def _actions(seed: int, n: int) -> np.ndarray:
+    a = np.random.default_rng(seed).normal(0, 0.4, (n, 7)).astype(np.float32)
+    a[:, 3:6] = 0.0
+    return np.clip(a, -1, 1)
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, np.ndarray):
+        return a.dtype == b.dtype and np.array_equal(a, b)
+    return a == b
+
+
+def test_obs_layout_and_info(cached_env):
+    env = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10)
+    obs, info = env.reset(seed=0, options={"task_id": TASK, "failure": None})
+    assert env.observation_space.contains(obs)
+    meta = task_meta("Goal", TASK)
+    assert info["instruction"] == meta["instruction"] and info["task_id"] == TASK
+    assert info["object_names"] == meta["objects"] == env.unwrapped.object_names
+    n = len(meta["objects"])
+    assert info["object_mask"].sum() == n
+    # slot i = pos(3) + quat xyzw(4); padded slots are zero
+    raw = env.unwrapped.raw_env.env
+    pos0 = raw.sim.data.body_xpos[raw.obj_body_id[meta["objects"][0]]]
+    np.testing.assert_allclose(obs["object_state"][:3], pos0, atol=1e-6)
+    assert not obs["object_state"][n * 7 : env.unwrapped.n_object_slots * 7].any()
+    eef = raw.sim.data.site_xpos[raw.robots[0].eef_site_id]
+    np.testing.assert_allclose(obs["state"][:3], eef, atol=1e-6)
+    assert info["failure"] is None and info["recovery_entry"] is None
+
+
+def test_fixed_task_has_exact_object_state(cached_env):
+    env = cached_env("B2FFLibero-Goal-v0", obs_mode="state", task_id=TASK)
+    meta = task_meta("Goal", TASK)
+    assert env.observation_space["object_state"].shape == (7 * len(meta["objects"]) + len(meta["articulation_joints"]),)
+    obs, info = env.reset(seed=0)
+    assert info["task_id"] == TASK and env.observation_space.contains(obs)
+    with pytest.raises(ValueError, match="fixed task_id"):
+        env.reset(options={"task_id": 2})
+
+
+def test_same_seed_same_episode_bit_for_bit(cached_env):
+    # Two different env objects, and the second one after an unrelated episode.
+    a = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10)
+    b = gym.make(GOAL_INJECT, obs_mode="state", action_chunk=10)
+    try:
+        b.reset(seed=99, options={"task_id": TASK})
+        b.step(_actions(5, 10))
+        acts = _actions(1, 60)
+        runs = []
+        for env in (a, b):
+            obs, info = env.reset(seed=7, options={"task_id": TASK, "failure": {"type": "object_xy", "step": 25}})
+            trace = [(obs, info)]
+            for k in range(6):
+                obs, r, term, trunc, info = env.step(acts[10 * k : 10 * k + 10])
+                trace.append((obs, info))
+            runs.append(trace)
+        assert runs[0][-1][1]["failure"]["injected"]
+        assert _same(runs[0], runs[1])
+    finally:
+        b.close()
+
+
+def test_chunked_step_equals_single_steps(cached_env):
+    chunked = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10)
+    single = cached_env(GOAL_INJECT, obs_mode="state")
+    acts = _actions(2, 30)
+    opts = {"task_id": TASK, "init_state_id": 3, "failure": {"type": "gripper_xy", "bin": 0, "step": 15}}
+    chunked.reset(seed=3, options=opts)
+    single.reset(seed=3, options=opts)
+    for k in range(3):
+        obs_c, _, _, _, info_c = chunked.step(acts[10 * k : 10 * k + 10])
+        for a in acts[10 * k : 10 * k + 10]:
+            obs_s, _, _, _, info_s = single.step(a)
+    assert info_c["sim_steps"] == 10 and info_s["sim_steps"] == 1
+    assert _same(obs_c, obs_s)
+    assert info_c["episode_sim_steps"] == info_s["episode_sim_steps"] == 30
+    fc, fs = info_c["failure"], info_s["failure"]
+    assert fc["injected"] and _same(fc, fs)
+    # App. B.1: injected at the end of sim step 15 -> first decision after it is chunk 2 (L=10)
+    assert info_c["recovery_entry"] == 2 and info_s["recovery_entry"] == 2
+
+
+def test_truncation_counts_sim_steps_not_calls(cached_env):
+    env = cached_env("B2FFLibero-Goal-v0", obs_mode="state", action_chunk=7, horizon=20)
+    env.reset(seed=0, options={"task_id": TASK})
+    steps = []
+    trunc = False
+    while not trunc:
+        _, _, term, trunc, info = env.step(np.zeros((7, 7)))
+        assert not term
+        steps.append(info["sim_steps"])
+    assert steps == [7, 7, 6] and info["episode_sim_steps"] == 20
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros((7, 7)))
+
+
+def _measure(env, ftype, fbin, init_state_id=0):
+    """Inject at a chunk boundary under hold actions; measure the change from the observations."""
+    hold = np.zeros((10, 7), np.float32)
+    hold[:, -1] = -1
+    obs0, info = env.reset(
+        seed=fbin,
+        options={"task_id": TASK, "init_state_id": init_state_id, "failure": {"type": ftype, "bin": fbin, "step": 20}},
+    )
+    obs_a, *_ = env.step(hold)
+    obs_b, _, _, _, info = env.step(hold)  # the injection happens at the end of this chunk
+    return obs_a, obs_b, info["failure"]
+
+
+@pytest.mark.parametrize("fbin", range(3))
+def test_gripper_xy_lands_in_bin(cached_env, fbin):
+    env = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10)
+    obs_a, obs_b, f = _measure(env, "gripper_xy", fbin)
+    assert f["injected"], f
+    moved = np.linalg.norm(obs_b["state"][:2] - obs_a["state"][:2])
+    lo, hi = FAILURE_BINS["gripper_xy"][fbin]
+    assert lo <= f["applied"]["magnitude_m"] <= hi
+    assert abs(moved - f["applied"]["magnitude_m"]) < 0.003  # only hold-drift beyond the push
+
+
+@pytest.mark.parametrize("fbin", range(3))
+def test_object_xy_lands_in_bin(cached_env, fbin):
+    env = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10)
+    obs_a, obs_b, f = _measure(env, "object_xy", fbin)
+    assert f["injected"] and f["object"] == "akita_black_bowl_1"
+    slot = env.unwrapped.object_names.index(f["object"])
+    moved = np.linalg.norm(
+        obs_b["object_state"][7 * slot : 7 * slot + 2] - obs_a["object_state"][7 * slot : 7 * slot + 2]
+    )
+    lo, hi = FAILURE_BINS["object_xy"][fbin]
+    assert lo <= moved <= hi
+    assert abs(moved - f["applied"]["magnitude_m"]) < 1e-5
+
+
+@pytest.mark.parametrize("fbin", range(2))
+def test_object_laydown_lands_in_bin(cached_env, fbin):
+    env = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10)
+    obs_a, obs_b, f = _measure(env, "object_laydown", fbin)
+    assert f["injected"], f
+    lo, hi = FAILURE_BINS["object_laydown"][fbin]
+    assert lo <= f["applied"]["tilt_deg"] <= hi
+    slot = env.unwrapped.object_names.index(f["object"])
+    xyzw_a, xyzw_b = (
+        obs_a["object_state"][7 * slot + 3 : 7 * slot + 7],
+        obs_b["object_state"][7 * slot + 3 : 7 * slot + 7],
+    )
+    settled = tilt_deg(np.roll(xyzw_a, 1).astype(np.float64), np.roll(xyzw_b, 1).astype(np.float64))
+    assert settled >= 20.0  # it stays laid down, even when a round base rolls partly back
+    # obs come from robosuite observables, sampled up to one physics substep before the step ends
+    assert abs(settled - f["applied"]["settled_tilt_deg"]) < 2.0
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [
+        ({"failure": {"type": "grip"}}, "gripper_xy, object_xy, object_laydown"),
+        ({"failure": {"type": "object_xy", "bin": 3}}, r"\[0, 1, 2\]"),
+        ({"failure": {"type": "object_laydown", "bin": 2}}, r"\[0, 1\]"),
+        ({"failure": {"type": "object_xy", "bin": 0, "magnitude_m": 0.05}}, "outside the allowed range"),
+        ({"failure": {"type": "gripper_xy", "object": "plate_1"}}, "only applies"),
+        ({"failure": {"type": "object_xy", "object": "teapot"}}, "not one of the task's objects"),
+        ({"failure": {"type": "object_xy", "angle_deg": 80}}, "do not apply"),
+        ({"failure": {"type": "object_xy", "step": 0}}, "1..299"),
+        ({"failure": {"typ": "object_xy"}}, "unknown failure key"),
+        ({"task_id": 12}, "0..9"),
+        ({"init_state_id": 50}, "0..49"),
+        ({"seed": 3}, "unknown reset option"),
+        ({"task_id": 0, "failure": {"type": "object_xy"}}, "no movable goal object"),
+    ],
+)
+def test_invalid_reset_options_raise(cached_env, options, match):
+    env = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10)
+    options = {"task_id": TASK, **options}
+    with pytest.raises(ValueError, match=match):
+        env.reset(seed=0, options=options)
+
+
+def test_invalid_actions_and_standard_env_failure_raise(cached_env):
+    env = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10)
+    env.reset(seed=0, options={"task_id": TASK})
+    with pytest.raises(ValueError, match=r"\(10, 7\)"):
+        env.step(np.zeros(7))
+    bad = np.zeros((10, 7))
+    bad[3, 2] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(bad)
+    std = cached_env("B2FFLibero-Goal-v0", obs_mode="state")
+    with pytest.raises(ValueError, match="Inject"):
+        std.reset(options={"task_id": TASK, "failure": {"type": "object_xy"}})
+
+
+def test_snapshot_restore_bitwise_over_branches(cached_env):
+    env = cached_env(GOAL_INJECT, action_chunk=5, render_mode="rgb_array")
+    env.reset(seed=4, options={"task_id": TASK, "failure": {"type": "object_laydown", "step": 18}})
+    env.step(_actions(3, 5))
+    snap = pickle.loads(pickle.dumps(env.unwrapped.snapshot()))
+    acts = _actions(4, 20)
+    # the original continuation, then three restored branches
+    branches = []
+    for k in range(4):
+        if k:
+            obs, info = env.unwrapped.restore(snap)
+        trace = []
+        for j in range(4):
+            obs, r, term, trunc, info = env.step(acts[5 * j : 5 * j + 5])
+            trace.append((obs, term, trunc, info))
+        trace.append(env.unwrapped.raw_env.env.sim.data.qpos.copy())
+        trace.append(env.render())
+        branches.append(trace)
+    assert branches[0][3][3]["failure"]["injected"]  # the branches cross the injection
+    for other in branches[1:]:
+        assert _same(branches[0], other)
+    # another branch with different actions really differs (the check can fail)
+    env.unwrapped.restore(snap)
+    for j in range(4):
+        obs, *_ = env.step(-acts[5 * j : 5 * j + 5])
+    assert not np.array_equal(obs["state"], branches[0][3][0]["state"])
+
+
+def test_images_upright_and_sized(cached_env):
+    env = cached_env("B2FFLibero-Goal-v0", camera_height=96, camera_width=112)
+    obs, _ = env.reset(seed=0, options={"task_id": TASK})
+    for key in ("agentview_image", "wrist_image"):
+        assert obs[key].shape == (96, 112, 3) and obs[key].dtype == np.uint8
+    img = obs["agentview_image"].astype(float)
+    # agentview looks from the table's far end at the robot: the bright table top fills the lower half
+    assert img[48:].mean() > img[:20].mean()
+    assert NUM_SETTLE_STEPS == 10
