@@ -245,12 +245,25 @@ class B2FFLiberoEnv(gym.Env):
         if self.inject:
             fopt = options.get("failure", {})
             if fopt is not None:
+                types = self.failure_types
+                if (
+                    isinstance(fopt, dict)
+                    and fopt.get("object") is None
+                    and not _goal_objects(task_meta(self.suite.name, task_id))
+                ):
+                    # No movable goal object (e.g. "turn on the stove"): sample only gripper pushes.
+                    types = tuple(t for t in types if t not in OBJECT_TYPES)
+                    if not types and fopt.get("type") is None:
+                        raise ValueError(
+                            f"task {task_id} has no movable goal object and failure_types {self.failure_types} "
+                            "allows only object failures"
+                        )
                 spec = parse_failure(
                     fopt,
                     rng,
                     step_range=self.failure_step_range,
                     max_step=self.horizon,
-                    types=self.failure_types,
+                    types=types or self.failure_types,
                     bins=self.failure_bins,
                 )
                 if spec.type in OBJECT_TYPES:

@@ -9,6 +9,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import b2ff_gym
+from b2ff_gym.suites import task_meta
 
 
 def _check(env_id: str, **kwargs) -> None:
@@ -20,6 +21,13 @@ def _check(env_id: str, **kwargs) -> None:
             warnings.simplefilter("ignore")  # checker advice on image layout etc. is not a failure
             check_env(env.unwrapped, skip_render_check=True)
             sb3_checker.check_env(env.unwrapped, warn=False)
+        # the committed suite metadata (which sizes object_state) matches the live LIBERO model
+        u = env.unwrapped
+        meta = task_meta(u.suite.name, u._task_id)
+        raw = u.raw_env.env
+        assert list(raw.objects_dict) == meta["objects"]
+        assert [j for fx in raw.fixtures_dict.values() for j in fx.joints] == meta["articulation_joints"]
+        assert raw.parsed_problem["goal_state"] == meta["goal_state"]
     finally:
         env.close()
 
@@ -31,6 +39,7 @@ def test_env_checkers(env_id):
 
 
 @pytest.mark.slow
+@pytest.mark.ci_slow
 def test_env_checker_padded_multitask_obs():
     _check("B2FFLibero-Long-Inject-v0", obs_mode="state")
 
@@ -47,3 +56,15 @@ def test_record_video_with_rgb_array(tmp_path):
         done = term or trunc
     env.close()
     assert list(tmp_path.glob("*.mp4"))
+
+
+def test_demo_main_job_writes_video_and_summary(tmp_path):
+    import json
+
+    from b2ff_gym.demo import DemoConfig, run_demo
+
+    run_demo(DemoConfig(episodes=1, horizon=30, failure_step=12, out=tmp_path))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    (ep,) = summary["episodes"]
+    assert ep["failure"]["type"] == "gripper_xy" and ep["failure"]["injected"]
+    assert ep["sim_steps"] == 30 and (tmp_path / "goal_ep0_gripper_xy.mp4").stat().st_size > 1000

@@ -198,6 +198,15 @@ def test_invalid_reset_options_raise(cached_env, options, match):
         env.reset(seed=0, options=options)
 
 
+def test_sampled_failures_fit_the_task(cached_env):
+    env = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10)
+    # task 7 "turn on the stove" has no movable goal object: only gripper pushes are sampled
+    types = {env.reset(seed=s, options={"task_id": 7})[1]["failure"]["type"] for s in range(12)}
+    assert types == {"gripper_xy"}
+    types = {env.reset(seed=s, options={"task_id": TASK})[1]["failure"]["type"] for s in range(12)}
+    assert types == {"gripper_xy", "object_xy", "object_laydown"}
+
+
 def test_invalid_actions_and_standard_env_failure_raise(cached_env):
     env = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10)
     env.reset(seed=0, options={"task_id": TASK})
