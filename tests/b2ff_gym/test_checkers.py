@@ -5,6 +5,7 @@ from __future__ import annotations
 import warnings
 
 import gymnasium as gym
+import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
@@ -12,36 +13,76 @@ import b2ff_gym
 from b2ff_gym.suites import task_meta
 
 
-def _check(env_id: str, **kwargs) -> None:
+def _check(env: gym.Env) -> None:
     from stable_baselines3.common import env_checker as sb3_checker
 
-    env = gym.make(env_id, disable_env_checker=True, **kwargs)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # checker advice on image layout etc. is not a failure
-            check_env(env.unwrapped, skip_render_check=True)
-            sb3_checker.check_env(env.unwrapped, warn=False)
-        # the committed suite metadata (which sizes object_state) matches the live LIBERO model
-        u = env.unwrapped
-        meta = task_meta(u.suite.name, u._task_id)
-        raw = u.raw_env.env
-        assert list(raw.objects_dict) == meta["objects"]
-        assert [j for fx in raw.fixtures_dict.values() for j in fx.joints] == meta["articulation_joints"]
-        assert raw.parsed_problem["goal_state"] == meta["goal_state"]
-    finally:
-        env.close()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # checker advice on image layout etc. is not a failure
+        check_env(env.unwrapped, skip_render_check=True)
+        sb3_checker.check_env(env.unwrapped, warn=False)
+    # the committed suite metadata (which sizes object_state) matches the live LIBERO model
+    u = env.unwrapped
+    meta = task_meta(u.suite.name, u._task_id)
+    raw = u.raw_env.env
+    assert list(raw.objects_dict) == meta["objects"]
+    assert [j for fx in raw.fixtures_dict.values() for j in fx.joints] == meta["articulation_joints"]
+    assert raw.parsed_problem["goal_state"] == meta["goal_state"]
+
+
+def _rollout(env: gym.Env, seed: int, n: int) -> list:
+    obs, info = env.reset(seed=seed)
+    out = [obs, info["failure"] if "failure" in info else None]
+    acts = np.random.default_rng(seed).uniform(-0.5, 0.5, (n, 7)).astype(np.float32)
+    for a in acts:
+        obs, r, term, trunc, info = env.step(a)
+        out.append((obs, r, term, trunc))
+    return out
+
+
+def _equal(a, b) -> bool:
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, np.ndarray):
+        return np.array_equal(a, b)
+    return a == b
+
+
+# Images on two ids (rendering costs ~0.25 s a frame here), the fast state path on the others.
+RGB_IDS = ("B2FFLibero-Goal-v0", "B2FFLibero-Spatial-Inject-v0")
 
 
 @pytest.mark.parametrize("env_id", b2ff_gym.ENV_IDS)
-def test_env_checkers(env_id):
+def test_env_checkers_and_seeded_determinism(env_id):
     # A fixed task keeps the checkers' many seeded resets from rebuilding a model (2-5 s) each time.
-    _check(env_id, task_id=b2ff_gym.ENV_IDS.index(env_id) % 10)
+    kwargs = {"task_id": b2ff_gym.ENV_IDS.index(env_id) % 10}
+    if env_id not in RGB_IDS:
+        kwargs["obs_mode"] = "state"
+    envs = [gym.make(env_id, disable_env_checker=True, **kwargs) for _ in range(2)]
+    try:
+        _check(envs[0])
+        # two separate env objects, same seed -> the same rollout
+        if "Inject" in env_id:  # make the injection fall inside the short rollout
+            for e in envs:
+                e.unwrapped.failure_step_range = (3, 5)
+        a, b = (_rollout(e, seed=11, n=8) for e in envs)
+        assert _equal(a, b)
+        if "Inject" in env_id:
+            assert a[1]["type"] in b2ff_gym.FAILURE_TYPES
+    finally:
+        for e in envs:
+            e.close()
 
 
 @pytest.mark.slow
 @pytest.mark.ci_slow
 def test_env_checker_padded_multitask_obs():
-    _check("B2FFLibero-Long-Inject-v0", obs_mode="state")
+    env = gym.make("B2FFLibero-Long-Inject-v0", obs_mode="state", disable_env_checker=True)
+    try:
+        _check(env)
+    finally:
+        env.close()
 
 
 def test_record_video_with_rgb_array(tmp_path):
