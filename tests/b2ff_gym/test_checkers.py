@@ -39,22 +39,12 @@ def _rollout(env: gym.Env, seed: int, n: int) -> list:
     return out
 
 
-def _equal(a, b) -> bool:
-    if isinstance(a, dict):
-        return a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a)
-    if isinstance(a, (list, tuple)):
-        return len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b, strict=True))
-    if isinstance(a, np.ndarray):
-        return np.array_equal(a, b)
-    return a == b
-
-
 # Images on two ids (rendering costs ~0.25 s a frame here), the fast state path on the others.
 RGB_IDS = ("B2FFLibero-Goal-v0", "B2FFLibero-Spatial-Inject-v0")
 
 
 @pytest.mark.parametrize("env_id", b2ff_gym.ENV_IDS)
-def test_env_checkers_and_seeded_determinism(env_id):
+def test_env_checkers_and_seeded_determinism(env_id, tree_equal):
     # A fixed task keeps the checkers' many seeded resets from rebuilding a model (2-5 s) each time.
     kwargs = {"task_id": b2ff_gym.ENV_IDS.index(env_id) % 10}
     if env_id not in RGB_IDS:
@@ -67,7 +57,7 @@ def test_env_checkers_and_seeded_determinism(env_id):
             for e in envs:
                 e.unwrapped.failure_step_range = (3, 5)
         a, b = (_rollout(e, seed=11, n=8) for e in envs)
-        assert _equal(a, b)
+        assert tree_equal(a, b)
         if "Inject" in env_id:
             assert a[1]["type"] in b2ff_gym.FAILURE_TYPES
     finally:

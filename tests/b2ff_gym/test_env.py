@@ -22,16 +22,6 @@ def _actions(seed: int, n: int) -> np.ndarray:
     return np.clip(a, -1, 1)
 
 
-def _same(a, b) -> bool:
-    if isinstance(a, dict):
-        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
-    if isinstance(a, (list, tuple)):
-        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
-    if isinstance(a, np.ndarray):
-        return a.dtype == b.dtype and np.array_equal(a, b)
-    return a == b
-
-
 def test_obs_layout_and_info(cached_env):
     env = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10)
     obs, info = env.reset(seed=0, options={"task_id": TASK, "failure": None})
@@ -61,7 +51,7 @@ def test_fixed_task_has_exact_object_state(cached_env):
         env.reset(options={"task_id": 2})
 
 
-def test_same_seed_same_episode_bit_for_bit(cached_env):
+def test_same_seed_same_episode_bit_for_bit(cached_env, tree_equal):
     # Two different env objects, and the second one after an unrelated episode.
     a = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10)
     b = gym.make(GOAL_INJECT, obs_mode="state", action_chunk=10)
@@ -78,12 +68,12 @@ def test_same_seed_same_episode_bit_for_bit(cached_env):
                 trace.append((obs, info))
             runs.append(trace)
         assert runs[0][-1][1]["failure"]["injected"]
-        assert _same(runs[0], runs[1])
+        assert tree_equal(runs[0], runs[1])
     finally:
         b.close()
 
 
-def test_chunked_step_equals_single_steps(cached_env):
+def test_chunked_step_equals_single_steps(cached_env, tree_equal):
     chunked = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10)
     single = cached_env(GOAL_INJECT, obs_mode="state")
     acts = _actions(2, 30)
@@ -95,10 +85,10 @@ def test_chunked_step_equals_single_steps(cached_env):
         for a in acts[10 * k : 10 * k + 10]:
             obs_s, _, _, _, info_s = single.step(a)
     assert info_c["sim_steps"] == 10 and info_s["sim_steps"] == 1
-    assert _same(obs_c, obs_s)
+    assert tree_equal(obs_c, obs_s)
     assert info_c["episode_sim_steps"] == info_s["episode_sim_steps"] == 30
     fc, fs = info_c["failure"], info_s["failure"]
-    assert fc["injected"] and _same(fc, fs)
+    assert fc["injected"] and tree_equal(fc, fs)
     # App. B.1: injected at the end of sim step 15 -> first decision after it is chunk 2 (L=10)
     assert info_c["recovery_entry"] == 2 and info_s["recovery_entry"] == 2
 
@@ -221,7 +211,7 @@ def test_invalid_actions_and_standard_env_failure_raise(cached_env):
         std.reset(options={"task_id": TASK, "failure": {"type": "object_xy"}})
 
 
-def test_snapshot_restore_bitwise_over_branches(cached_env):
+def test_snapshot_restore_bitwise_over_branches(cached_env, tree_equal):
     env = cached_env(GOAL_INJECT, action_chunk=5, render_mode="rgb_array")
     env.reset(seed=4, options={"task_id": TASK, "failure": {"type": "object_laydown", "step": 18}})
     env.step(_actions(3, 5))
@@ -241,7 +231,7 @@ def test_snapshot_restore_bitwise_over_branches(cached_env):
         branches.append(trace)
     assert branches[0][3][3]["failure"]["injected"]  # the branches cross the injection
     for other in branches[1:]:
-        assert _same(branches[0], other)
+        assert tree_equal(branches[0], other)
     # another branch with different actions really differs (the check can fail)
     env.unwrapped.restore(snap)
     for j in range(4):
