@@ -10,6 +10,7 @@ import pytest
 
 from b2ff_gym.failures import FAILURE_BINS
 from b2ff_gym.inject import tilt_deg
+from b2ff_gym.instances import load_instances
 from b2ff_gym.suites import NUM_SETTLE_STEPS, task_meta
 
 GOAL_INJECT = "B2FFLibero-Goal-Inject-v0"
@@ -178,12 +179,15 @@ def test_object_laydown_lands_in_bin(cached_env, fbin):
         ({"task_id": 12}, "0..9"),
         ({"init_state_id": 50}, "0..49"),
         ({"seed": 3}, "unknown reset option"),
+        ({"instance": load_instances("Object", "test")[0]}, "does not match"),
+        ({"instance": {"task_id": 1}}, "instance must be a dict"),
         ({"task_id": 0, "failure": {"type": "object_xy"}}, "no movable goal object"),
     ],
 )
 def test_invalid_reset_options_raise(cached_env, options, match):
     env = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10)
-    options = {"task_id": TASK, **options}
+    if "instance" not in options:
+        options = {"task_id": TASK, **options}
     with pytest.raises(ValueError, match=match):
         env.reset(seed=0, options=options)
 
@@ -248,3 +252,19 @@ def test_images_upright_and_sized(cached_env):
     # agentview looks from the table's far end at the robot: the bright table top fills the lower half
     assert img[48:].mean() > img[:20].mean()
     assert NUM_SETTLE_STEPS == 10
+
+
+def test_restore_switches_task_and_rejects_other_suites(cached_env, tree_equal):
+    env = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10)
+    env.reset(seed=2, options={"task_id": TASK, "failure": None})
+    env.step(_actions(6, 10))
+    snap = env.unwrapped.snapshot()
+    acts = _actions(7, 20)
+    first = [env.step(acts[:10])[0], env.step(acts[10:])[0]]
+    env.reset(seed=2, options={"task_id": 4, "failure": None})  # another model
+    obs, info = env.unwrapped.restore(snap)
+    assert info["task_id"] == TASK
+    assert tree_equal(first, [env.step(acts[:10])[0], env.step(acts[10:])[0]])
+    other = cached_env("B2FFLibero-Object-v0", obs_mode="state", task_id=0)
+    with pytest.raises(ValueError, match="suite 'Goal'"):
+        other.unwrapped.restore(snap)
