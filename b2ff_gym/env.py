@@ -29,7 +29,9 @@ PUSH_TOL = 0.001  # m
 MAX_ATTEMPTS = 12  # directions tried before a requested failure is declared impossible here
 OTHER_OBJECT_TOL = 0.01  # m: a perturbation that moves another object further is rejected
 MIN_SETTLED_TILT_DEG = 20.0  # a laydown whose object rolls back below this is no laydown: rejected
-LIFT_STEPS = np.arange(0.0, 0.0601, 0.005)  # m: laydown lifts tried to clear contacts
+# m: lifts tried, lowest first, to clear contacts (App. E: "a small lift when needed"). A plate
+# standing on its rim needs ~its radius; a bowl shifted off the ramekin it sits on needs a few cm.
+LIFT_STEPS = np.arange(0.0, 0.1201, 0.005)
 
 
 class B2FFLiberoEnv(gym.Env):
@@ -503,15 +505,13 @@ class B2FFLiberoEnv(gym.Env):
         if ftype == "object_xy":
             th = np.deg2rad(p["direction_deg"])
             new[:2] += p["magnitude_m"] * np.array([np.cos(th), np.sin(th)])
-            lifts = [0.0]
         else:
             new[3:] = inject.tilted_quat(pose0[3:], p["axis"], p["sign"], p["angle_deg"])
-            lifts = list(LIFT_STEPS)
-        why = inject.workspace_violation(self._raw, new[:3])
+        why = inject.workspace_violation(self._raw, new[:3], reference=pose0[:3])
         if why:
             return None, why
         lift_used = None
-        for lift in lifts:
+        for lift in LIFT_STEPS:
             data.qpos[qa[0] : qa[1]] = new + np.array([0, 0, lift, 0, 0, 0, 0])
             data.qvel[va[0] : va[1]] = 0.0
             mujoco.mj_forward(model, data)
@@ -541,7 +541,7 @@ class B2FFLiberoEnv(gym.Env):
             return None, f"applied {value:.4g}, outside bin {FAILURE_BINS[ftype][fbin]}"
         if ftype == "object_laydown" and applied["settled_tilt_deg"] < MIN_SETTLED_TILT_DEG:
             return None, f"object rolled back upright (settled tilt {applied['settled_tilt_deg']:.1f} deg)"
-        why = inject.workspace_violation(self._raw, pose1[:3])
+        why = inject.workspace_violation(self._raw, pose1[:3], reference=pose0[:3])
         if why:
             return None, f"after settling: {why}"
         objs_after = self._object_xy()

@@ -63,8 +63,19 @@ def table_bounds(model: Any, data: Any) -> tuple[np.ndarray, np.ndarray] | None:
     return None
 
 
-def workspace_violation(raw_env: Any, point: np.ndarray, camera: str = "agentview") -> str | None:
-    """Why ``point`` is not a valid place for the perturbed object / gripper, or None if it is."""
+def _border(uv: np.ndarray) -> float:
+    """Distance of normalised image coordinates to the nearest image edge (negative outside)."""
+    return float(min(uv.min(), 1.0 - uv.max()))
+
+
+def workspace_violation(
+    raw_env: Any, point: np.ndarray, camera: str = "agentview", reference: np.ndarray | None = None
+) -> str | None:
+    """Why ``point`` is not a valid place for the perturbed object / gripper, or None if it is.
+
+    ``reference`` (the pre-perturbation position) relaxes the view border for objects that already
+    sit closer to the image edge than ``VIEW_MARGIN``: they must then only stay that far inside.
+    """
     env = raw_env.env
     model, data = env.sim.model._model, env.sim.data._data
     base = np.asarray(env.robots[0].base_pos)
@@ -78,8 +89,10 @@ def workspace_violation(raw_env: Any, point: np.ndarray, camera: str = "agentvie
         lo, hi = bounds
         if np.any(point[:2] < lo + TABLE_MARGIN) or np.any(point[:2] > hi - TABLE_MARGIN):
             return "off the table"
-    uv = project_to_camera(model, data, camera, point)
-    if np.any(uv < VIEW_MARGIN) or np.any(uv > 1 - VIEW_MARGIN):
+    margin = VIEW_MARGIN
+    if reference is not None:
+        margin = min(margin, max(_border(project_to_camera(model, data, camera, reference)), 0.0))
+    if _border(project_to_camera(model, data, camera, point)) < margin:
         return f"outside the {camera} camera's view"
     return None
 
