@@ -25,7 +25,7 @@ DEMO_POLICIES = ("zero", "random")
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Config of ``b2ff demo``."""
+    """A few injected episodes with a built-in policy: MP4s + summary.json."""
 
     suite: str = "Goal"  # Object, Spatial, Goal or Long
     task_id: int = 1  # a pick-and-place task, so both object failure types apply
