@@ -8,12 +8,12 @@ import pytest
 
 import b2ff_gym  # noqa: F401  (registers the ids)
 
-_CACHE: dict[tuple, gym.Env] = {}
+_CACHE: dict[tuple[str, str], gym.Env] = {}
 
 
 def make_cached(env_id: str, **kwargs) -> gym.Env:
     """One env per (id, kwargs) for the whole session; closed at the end."""
-    key = (env_id, tuple(sorted(kwargs.items())))
+    key = (env_id, repr(sorted(kwargs.items())))
     if key not in _CACHE:
         _CACHE[key] = gym.make(env_id, disable_env_checker=True, **kwargs)
     return _CACHE[key]

@@ -268,3 +268,20 @@ def test_restore_switches_task_and_rejects_other_suites(cached_env, tree_equal):
     other = cached_env("B2FFLibero-Object-v0", obs_mode="state", task_id=0)
     with pytest.raises(ValueError, match="suite 'Goal'"):
         other.unwrapped.restore(snap)
+
+
+def test_env_kwargs_restrict_sampling(cached_env):
+    env = cached_env(
+        GOAL_INJECT,
+        obs_mode="state",
+        action_chunk=10,
+        failure_types=("object_xy",),
+        failure_bins={"object_xy": (2,)},
+        failure_step_range=(11, 12),
+    )
+    for s in range(5):
+        f = env.reset(seed=s, options={"task_id": TASK})[1]["failure"]
+        assert (f["type"], f["bin"]) == ("object_xy", 2) and f["step"] in (11, 12)
+        assert 0.05 <= f["requested"]["magnitude_m"] <= 0.06
+    with pytest.raises(ValueError, match="grip"):
+        cached_env(GOAL_INJECT, failure_types=("grip",))
