@@ -396,13 +396,15 @@ class B2FFLiberoEnv(gym.Env):
         return self._build_obs(self._raw_obs), self._info()
 
     # ------------------------------------------------------------------ failure injection
-    def _hold_step(self) -> dict[str, np.ndarray]:
-        """One control step with the arm holding its pose and the last gripper command."""
+    def _injection_step(self, pos_cmd: np.ndarray | None = None) -> None:
+        """One control step the policy does not see: hold the pose (or move by ``pos_cmd``), keep the
+        last gripper command."""
         a = np.zeros(7)
+        if pos_cmd is not None:
+            a[:3] = pos_cmd
         a[-1] = self._episode["gripper_cmd"]
-        raw_obs, _, success, _ = self._raw.step(a)
+        self._raw_obs, _, success, _ = self._raw.step(a)
         self._episode["success"] = self._episode["success"] or bool(success)
-        return raw_obs
 
     def _object_xy(self) -> dict[str, np.ndarray]:
         data = self._raw.env.sim.data
@@ -454,11 +456,10 @@ class B2FFLiberoEnv(gym.Env):
         ep["recovery_entry"] = math.ceil(ep["t"] / self.decision_chunk)
 
     def _restore_keep_rng(self, snap: snapshot.SimSnapshot) -> None:
-        state = copy.deepcopy(self.np_random.bit_generator.state)
-        episode = self._episode
+        """Undo a rejected attempt: sim, observation and success flag; the RNG stream goes on."""
         snapshot.restore(self._raw, snap)
-        self._episode = episode
-        self.np_random.bit_generator.state = state
+        self._raw_obs = copy.deepcopy(snap.extra["raw_obs"])
+        self._episode["success"] = snap.extra["episode"]["success"]
 
     def _apply(self, ftype: str, fbin: int, p: dict[str, Any], obj: str | None) -> tuple[dict[str, Any] | None, str]:
         e = self._raw.env
@@ -476,12 +477,9 @@ class B2FFLiberoEnv(gym.Env):
                 err = target - data.site_xpos[e.robots[0].eef_site_id]
                 if np.linalg.norm(err[:2]) < PUSH_TOL:
                     break
-                a = np.zeros(7)
-                a[:3] = np.clip(1.5 * err / 0.05, -1.0, 1.0)
-                a[-1] = self._episode["gripper_cmd"]
-                self._raw_obs, _, success, _ = self._raw.step(a)
+                self._injection_step(np.clip(1.5 * err / 0.05, -1.0, 1.0))
             for _ in range(3):
-                self._raw_obs = self._hold_step()
+                self._injection_step()
             eef1 = data.site_xpos[e.robots[0].eef_site_id].copy()
             disp = eef1[:2] - eef0[:2]
             applied = {
@@ -523,7 +521,7 @@ class B2FFLiberoEnv(gym.Env):
             return None, f"interpenetrates {other} by {depth * 1000:.1f} mm"
         placed = data.qpos[qa[0] : qa[1]].copy()
         for _ in range(INJECT_SETTLE_STEPS):
-            self._raw_obs = self._hold_step()
+            self._injection_step()
         pose1 = data.qpos[qa[0] : qa[1]].copy()
         disp = pose1[:2] - pose0[:2]
         applied = {

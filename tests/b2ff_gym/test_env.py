@@ -285,3 +285,24 @@ def test_env_kwargs_restrict_sampling(cached_env):
         assert 0.05 <= f["requested"]["magnitude_m"] <= 0.06
     with pytest.raises(ValueError, match="grip"):
         cached_env(GOAL_INJECT, failure_types=("grip",))
+
+
+def test_rejected_attempts_leave_no_trace(cached_env, tree_equal, monkeypatch):
+    """When every direction is rejected, the episode continues exactly as if nothing was tried."""
+    env = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10)
+    acts = _actions(8, 30)
+
+    def run(failure):
+        env.reset(seed=5, options={"task_id": TASK, "init_state_id": 2, "failure": failure})
+        return [env.step(acts[10 * k : 10 * k + 10]) for k in range(3)]
+
+    clean = run(None)
+    import b2ff_gym.env as env_module
+
+    monkeypatch.setattr(env_module, "in_bin", lambda *a: False)  # reject after the push / settling
+    for ftype in ("gripper_xy", "object_xy"):
+        tried = run({"type": ftype, "step": 12})
+        f = tried[-1][4]["failure"]
+        assert not f["injected"] and len(f["attempts"]) == 12 and "error" in f
+        assert tried[-1][4]["recovery_entry"] is None
+        assert tree_equal([t[0] for t in clean], [t[0] for t in tried])
