@@ -149,6 +149,9 @@ class B2FFLiberoEnv(gym.Env):
             n: e.sim.model.get_joint_qvel_addr(e.objects_dict[n].joints[-1]) for n in self._meta["objects"]
         }
         self._joint_qpos_addr = [e.sim.model.get_joint_qpos_addr(j) for j in self._meta["articulation_joints"]]
+        # Slot masks depend only on the task: computed once here, copied into each info.
+        self._object_mask = np.arange(self.n_object_slots) < len(self._meta["objects"])
+        self._articulation_mask = np.arange(self.n_joint_slots) < len(self._meta["articulation_joints"])
 
     @property
     def raw_env(self) -> Any:
@@ -201,8 +204,8 @@ class B2FFLiberoEnv(gym.Env):
             "sim_steps": sim_steps,
             "episode_sim_steps": ep["t"],
             "object_names": self.object_names,
-            "object_mask": np.arange(self.n_object_slots) < len(self._meta["objects"]),
-            "articulation_mask": np.arange(self.n_joint_slots) < len(self._meta["articulation_joints"]),
+            "object_mask": self._object_mask.copy(),
+            "articulation_mask": self._articulation_mask.copy(),
         }
         if self.inject:
             info["failure"] = copy.deepcopy(ep["failure_info"])
