@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import tyro
 
 from b2ff_gym.demo import DemoConfig, run_demo
+from b2ff_gym.demos import CollectConfig, RenderConfig
 
 
 @dataclass(frozen=True)
@@ -28,6 +29,8 @@ def main() -> None:
         {
             "demo": DemoConfig,
             "make-instances": MakeInstancesConfig,
+            "collect-demos": CollectConfig,
+            "render-demos": RenderConfig,
         },
         prog="b2ff",
     )
@@ -35,6 +38,14 @@ def main() -> None:
         run_demo(cmd)
     elif isinstance(cmd, MakeInstancesConfig):
         make_instances(cmd)
+    elif isinstance(cmd, CollectConfig):
+        from b2ff_gym.demos import collect_demos
+
+        collect_demos(cmd)
+    elif isinstance(cmd, RenderConfig):
+        from b2ff_gym.demos import render_demos
+
+        render_demos(cmd)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,925 @@
+"""A privileged, closed-loop scripted expert for every LIBERO task (issue 3).
+
+It reads the task's BDDL goal (``parsed_problem['goal_state']``) and composes primitives -- pick and
+place, open / close a drawer, turn the stove knob, close a door -- into 7-D OSC actions in the env's
+own convention (delta position / rotation in [-1, 1], gripper -1 open .. +1 close).
+
+Closed-loop: every ``act`` re-reads the sim (object poses, finger width, articulation angles), and
+every phase change is triggered by the state (pose reached, fingers settled, object lifted), never by
+a step counter -- so the expert also finishes a task from any mid-episode state, e.g. right after an
+injected failure, and its actions are a function of the observation a learned policy could imitate.
+Paper Sec. 4.1 defines a *recoverable* failure as one after which the task stays feasible; this
+expert completing the task from the perturbed state is our checkable version of that.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from b2ff_gym import inject
+
+OPEN, CLOSE = -1.0, 1.0  # LIBERO gripper command convention
+MAX_WIDTH = 0.078  # m: Panda finger opening (sum of the two finger joints)
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertConfig:
+    """Gains and tolerances of the scripted expert."""
+
+    k_pos: float = 2.0  # P gain on (target - eef) / 0.05 m, clipped to [-1, 1] (OSC delta scale 5 cm)
+    k_descend: float = 1.5  # gentler gain on descents and placements
+    k_rot: float = 1.5  # P gain on the rotation-vector error / 0.5 rad
+    xy_tol: float = 0.008  # m: pre-grasp / transport xy tolerance
+    z_tol: float = 0.012  # m
+    yaw_tol_deg: float = 6.0  # yaw tolerance before descending
+    hover: float = 0.08  # m above the grasp point before descending
+    clearance: float = 0.04  # m: carried object's bottom above the tallest surface on its way
+    drop_gap: float = 0.015  # m: object bottom above the target surface when it is released
+    stall_speed: float = 0.0015  # m/step: the eef counts as stalled below this (contact)
+    finger_settled: float = 0.004  # rad/s-ish: finger joint speed below which the gripper has settled
+    max_retries: int = 6  # re-grasps of one sub-goal before the expert moves on
+    hold_tol: float = 0.03  # m: the object counts as held while it stays this close to its grasp offset
+
+
+def _yaw_quat_rot(yaw: float) -> NDArray[np.float64]:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rotvec(r: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotation vector of a 3x3 rotation matrix."""
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, r.reshape(-1))
+    v = np.zeros(3)
+    mujoco.mju_quat2Vel(v, q, 1.0)
+    return v
+
+
+def _wrap(a: float) -> float:
+    return float((a + np.pi) % (2 * np.pi) - np.pi)
+
+
+class Scene:
+    """Privileged geometry of one raw LIBERO env: eef, fingers, object footprints, surfaces."""
+
+    def __init__(self, raw_env: Any) -> None:
+        self.raw = raw_env
+        e = raw_env.env
+        self.e = e
+        self.model = e.sim.model._model
+        self.data = e.sim.data._data
+        robot = e.robots[0]
+        self.eef_site = robot.eef_site_id
+        self.finger_qpos = [self.model.jnt_qposadr[self.model.joint(j).id] for j in robot.gripper.joints]
+        self.finger_dof = [self.model.jnt_dofadr[self.model.joint(j).id] for j in robot.gripper.joints]
+        self.robot_bodies = set(
+            int(b)
+            for b in range(self.model.nbody)
+            if (mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_BODY, b) or "").startswith(("robot0", "gripper0"))
+        )
+        names = list(e.objects_dict) + list(e.fixtures_dict)
+        self.bodies = {n: inject.subtree_bodies(self.model, e.obj_body_id[n]) for n in names if n in e.obj_body_id}
+        self.geoms: dict[str, NDArray[np.int64]] = {}
+        body_of = self.model.geom_bodyid
+        collides = (self.model.geom_contype != 0) | (self.model.geom_conaffinity != 0)
+        for n, bs in self.bodies.items():
+            self.geoms[n] = np.flatnonzero(np.isin(body_of, bs) & collides)
+        self.body_owner = {int(b): n for n, bs in self.bodies.items() for b in bs}
+
+    # ---------------------------------------------------------------- robot
+    @property
+    def eef(self) -> NDArray[np.float64]:
+        return self.data.site_xpos[self.eef_site].copy()
+
+    @property
+    def eef_rot(self) -> NDArray[np.float64]:
+        return self.data.site_xmat[self.eef_site].reshape(3, 3).copy()
+
+    @property
+    def width(self) -> float:
+        q = self.data.qpos[self.finger_qpos]
+        return float(abs(q[0] - q[1]))
+
+    @property
+    def finger_speed(self) -> float:
+        return float(np.max(np.abs(self.data.qvel[self.finger_dof])))
+
+    # ---------------------------------------------------------------- geometry
+    def corners(self, name: str) -> NDArray[np.float64]:
+        """(8 G, 3) world corners of the collision-geom boxes of object / fixture ``name``."""
+        out = []
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+        for g in self.geoms[name]:
+            aabb = self.model.geom_aabb[g]
+            local = aabb[:3] + signs * aabb[3:]
+            rot = self.data.geom_xmat[g].reshape(3, 3)
+            out.append(self.data.geom_xpos[g] + local @ rot.T)
+        return np.concatenate(out) if out else np.zeros((0, 3))
+
+    def bounds(self, name: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        c = self.corners(name)
+        return c.min(0), c.max(0)
+
+    def pos(self, name: str) -> NDArray[np.float64]:
+        return self.data.xpos[self.e.obj_body_id[name]].copy()
+
+    def site(self, name: str) -> NDArray[np.float64]:
+        return self.data.site_xpos[self.model.site(name).id].copy()
+
+    def joint_qpos(self, joint: str) -> float:
+        return float(self.data.qpos[self.model.jnt_qposadr[self.model.joint(joint).id]])
+
+    def surface_z(self, xy: NDArray[np.float64], exclude: set[int], z0: float = 1.6) -> float:
+        """Height of the first collision surface below ``(x, y, z0)``, skipping bodies in ``exclude``."""
+        start = np.array([xy[0], xy[1], z0])
+        gid = np.zeros(1, dtype=np.int32)
+        for _ in range(20):
+            dist = mujoco.mj_ray(self.model, self.data, start, np.array([0.0, 0.0, -1.0]), None, 1, -1, gid)
+            if dist < 0:
+                return 0.0
+            hit = start[2] - dist
+            g = int(gid[0])
+            collides = self.model.geom_contype[g] != 0 or self.model.geom_conaffinity[g] != 0
+            if collides and int(self.model.geom_bodyid[g]) not in exclude:
+                return float(hit)
+            start = np.array([xy[0], xy[1], hit - 1e-4])
+        return float(start[2])
+
+    def predicate(self, pred: list[str]) -> bool:
+        return bool(self.e._eval_predicate(pred))
+
+
+@dataclasses.dataclass
+class Grasp:
+    """A top-down grasp: eef position and yaw (0 = fingers close along world y)."""
+
+    pos: NDArray[np.float64]
+    yaw: float
+    width: float  # expected object width between the fingers (m)
+
+
+class Skill:
+    """One sub-goal; ``act`` returns a 7-D action, or None once the skill is finished."""
+
+    name = "skill"
+
+    def __init__(self, expert: ScriptedExpert, goal: list[str]) -> None:
+        self.x = expert
+        self.s = expert.scene
+        self.cfg = expert.cfg
+        self.goal = goal
+        self.phase = "start"
+        self.retries = 0
+
+    def act(self) -> NDArray[np.float64] | None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class PickPlace(Skill):
+    """``On`` / ``In`` goals: reach, top-down grasp, lift, carry (servoing the object's xy), place."""
+
+    name = "pick_place"
+
+    def __init__(self, expert: ScriptedExpert, goal: list[str]) -> None:
+        super().__init__(expert, goal)
+        self.obj = goal[1]
+        self.target = goal[2]
+        self.grasp: Grasp | None = None
+        self.grasp_obj_pos: NDArray[np.float64] | None = None
+        self.hold_offset: NDArray[np.float64] | None = None
+        self.phase = "approach"
+
+    # ---------------------------------------------------------------- planning
+    def _target_point(self) -> tuple[NDArray[np.float64], float]:
+        """(xy, surface z) where the object should be released."""
+        s = self.s
+        if self.target in s.bodies:  # "On obj other_obj"
+            lo, hi = s.bounds(self.target)
+            xy = (lo[:2] + hi[:2]) / 2
+        else:
+            xy = s.site(self.target)[:2]
+        exclude = set(int(b) for b in s.bodies[self.obj]) | s.robot_bodies
+        return xy, s.surface_z(xy, exclude)
+
+    def _plan_grasp(self) -> Grasp:
+        s, cfg = self.s, self.cfg
+        pts = s.corners(self.obj)
+        lo, hi = pts.min(0), pts.max(0)
+        height = hi[2] - lo[2]
+        center = (lo + hi) / 2
+        others = [n for n in s.bodies if n != self.obj]
+        best: tuple[float, Grasp] | None = None
+        for yaw in np.deg2rad(np.arange(-90, 90, 7.5)):
+            close_dir = _yaw_quat_rot(yaw) @ np.array([0.0, 1.0, 0.0])
+            along = _yaw_quat_rot(yaw) @ np.array([1.0, 0.0, 0.0])
+            w_close = np.ptp(pts[:, :2] @ close_dir[:2])
+            w_along = np.ptp(pts[:, :2] @ along[:2])
+            cands: list[tuple[NDArray[np.float64], float, float]] = []
+            if w_close < MAX_WIDTH - 0.012:
+                if height > 0.12:  # tall (bottles): below the neck, so it is carried low enough to reach
+                    z = hi[2] - 0.45 * height
+                elif height > 0.045:
+                    z = max(lo[2] + 0.012, hi[2] - 0.03)
+                else:
+                    z = lo[2] + min(0.012, height / 2)
+                mid = (pts[:, :2] @ close_dir[:2]).min() + w_close / 2
+                mida = (pts[:, :2] @ along[:2]).min() + w_along / 2
+                xy = mid * close_dir[:2] + mida * along[:2]
+                cands.append((np.array([xy[0], xy[1], z]), w_close, 0.0))
+            else:  # wide (bowl, plate, mug): grasp the rim wall across the closing direction
+                z = hi[2] - min(0.02, max(0.006, height * 0.4))
+                for sgn in (-1.0, 1.0):
+                    proj = pts[:, :2] @ close_dir[:2]
+                    edge = proj.max() if sgn > 0 else proj.min()
+                    mida = (pts[:, :2] @ along[:2]).min() + w_along / 2
+                    xy = (edge - sgn * 0.012) * close_dir[:2] + mida * along[:2]
+                    cands.append((np.array([xy[0], xy[1], z]), 0.02, 0.02))
+            for p, w, extra in cands:
+                cost = abs(yaw) * 0.02 + extra + self._collision_cost(p, yaw, others)
+                # prefer rim points close to the robot base (reachable, less twisting)
+                cost += 0.01 * np.linalg.norm(p[:2] - np.array([-0.66, 0.0]))
+                if best is None or cost < best[0]:
+                    best = (cost, Grasp(pos=p, yaw=float(yaw), width=float(w)))
+        assert best is not None
+        self.grasp_obj_pos = center
+        return best[1]
+
+    def _collision_cost(self, p: NDArray[np.float64], yaw: float, others: list[str]) -> float:
+        """How much of other bodies lies inside the hand's box at grasp pose ``p`` (App.: ~±10.5 cm on y)."""
+        rot = _yaw_quat_rot(yaw)
+        cost = 0.0
+        for n in others:
+            pts = self.s.corners(n)
+            if len(pts) == 0:
+                continue
+            local = (pts - p) @ rot
+            inside = (np.abs(local[:, 0]) < 0.045) & (np.abs(local[:, 1]) < 0.105) & (local[:, 2] > -0.01)
+            # fingers: the part that goes down to the grasp height
+            fingers = (np.abs(local[:, 0]) < 0.02) & (np.abs(local[:, 1]) < 0.06) & (local[:, 2] > -0.02)
+            cost += 0.5 * inside.mean() + 2.0 * fingers.mean()
+        return cost
+
+    def _holding(self) -> bool:
+        if self.hold_offset is None or self.s.width < 0.004:
+            return False
+        return bool(np.linalg.norm(self.s.pos(self.obj) - self.s.eef - self.hold_offset) < self.cfg.hold_tol)
+
+    def _restart(self) -> None:
+        self.retries += 1
+        self.grasp = None
+        self.hold_offset = None
+        self.phase = "approach"
+
+    # ---------------------------------------------------------------- control
+    def act(self) -> NDArray[np.float64] | None:
+        s, cfg, x = self.s, self.cfg, self.x
+        if self.phase in ("lift", "carry", "lower") and not self._holding():
+            self._restart()
+        if self.phase in ("approach", "descend") and self.retries > cfg.max_retries:
+            return None
+        if self.phase in ("approach", "descend") and s.predicate(self.goal):
+            return None  # already satisfied (e.g. the failure put it there): nothing to do
+        if self.phase == "approach":
+            obj_c = (np.add(*s.bounds(self.obj))) / 2
+            if self.grasp is None or np.linalg.norm(obj_c - self.grasp_obj_pos) > 0.01:
+                self.grasp = self._plan_grasp()
+                self.travel_z = max(
+                    self.grasp.pos[2] + cfg.hover,
+                    travel_height(s, s.eef[:2], self.grasp.pos[:2], 0.08, skip={self.obj}) + 0.05,
+                )
+            g = self.grasp
+            hover = g.pos + np.array([0.0, 0.0, cfg.hover])
+            eef = s.eef
+            if x.yaw_error(g.yaw) > np.deg2rad(25):  # far from top-down at this yaw: turn in place first
+                return x.move(np.array([eef[0], eef[1], max(eef[2], hover[2])]), yaw=g.yaw, grip=OPEN, k=1.0)
+            far = np.linalg.norm(eef[:2] - g.pos[:2]) > 0.03
+            if far and eef[2] < self.travel_z - 0.03:  # up first, then across at the travel height
+                return x.move(np.array([eef[0], eef[1], self.travel_z]), yaw=None, grip=OPEN)
+            if far:
+                return x.move(np.array([g.pos[0], g.pos[1], self.travel_z]), yaw=g.yaw, grip=OPEN)
+            a = x.move(hover, yaw=g.yaw, grip=OPEN)
+            if (
+                np.linalg.norm(eef[:2] - hover[:2]) < cfg.xy_tol
+                and abs(eef[2] - hover[2]) < cfg.z_tol
+                and x.yaw_error(g.yaw) < np.deg2rad(cfg.yaw_tol_deg)
+                and s.width > min(MAX_WIDTH - 0.005, g.width + 0.025)
+            ):
+                self.phase = "descend"
+            return a
+        if self.phase == "descend":
+            g = self.grasp
+            assert g is not None
+            a = x.move(g.pos, yaw=g.yaw, grip=OPEN, k=cfg.k_descend)
+            if np.linalg.norm(s.eef - g.pos) < 0.006 or (s.eef[2] < g.pos[2] + 0.03 and x.stalled):
+                self.phase = "close"
+            return a
+        if self.phase == "close":
+            g = self.grasp
+            assert g is not None
+            a = x.move(g.pos, yaw=g.yaw, grip=CLOSE, k=cfg.k_descend)
+            if s.width < MAX_WIDTH - 0.01 and s.finger_speed < cfg.finger_settled and x.grip_cmd_held(CLOSE):
+                if s.width < 0.004:  # closed on nothing
+                    self._restart()
+                else:
+                    self.hold_offset = s.pos(self.obj) - s.eef
+                    self.lift_z = self._carry_z()
+                    self.phase = "lift"
+            return a
+        if self.phase == "lift":
+            target = s.eef.copy()
+            target[2] = self.lift_z
+            a = x.move(target, yaw=self.grasp.yaw if self.grasp else None, grip=CLOSE)
+            if s.eef[2] > self.lift_z - 0.015:
+                self.phase = "carry"
+            return a
+        if self.phase in ("carry", "lower"):
+            xy, surf = self._target_point()
+            obj_lo, _ = s.bounds(self.obj)
+            bottom_below_eef = s.eef[2] - obj_lo[2]
+            err_xy = xy - s.pos(self.obj)[:2]
+            if self.phase == "carry":
+                target = np.array([*(s.eef[:2] + err_xy), self.lift_z])
+                a = x.move(target, yaw=None, grip=CLOSE)
+                near = np.linalg.norm(err_xy) < 0.01 or (x.stalled and np.linalg.norm(err_xy) < 0.02)
+                if near and abs(s.eef[2] - self.lift_z) < 0.03:
+                    self.phase = "lower"
+                return a
+            place_z = surf + cfg.drop_gap + bottom_below_eef
+            target = np.array([*(s.eef[:2] + err_xy), place_z])
+            a = x.move(target, yaw=None, grip=CLOSE, k=cfg.k_descend)
+            if abs(s.eef[2] - place_z) < 0.008 or (x.stalled and s.eef[2] < place_z + 0.04):
+                self.phase = "release"
+            return a
+        if self.phase == "release":
+            a = x.hold(grip=OPEN)
+            if s.width > MAX_WIDTH - 0.01 or (s.finger_speed < cfg.finger_settled and x.grip_cmd_held(OPEN)):
+                self.retreat_z = s.eef[2] + 0.08
+                self.phase = "retreat"
+            return a
+        if self.phase == "retreat":
+            target = s.eef.copy()
+            target[2] = self.retreat_z
+            a = x.move(target, yaw=None, grip=OPEN)
+            if s.eef[2] > self.retreat_z - 0.02:
+                if s.predicate(self.goal):
+                    return None
+                self._restart()
+            return a
+        raise AssertionError(self.phase)
+
+    def _carry_z(self) -> float:
+        """Eef height that keeps the held object's bottom ``clearance`` above everything on its way."""
+        s = self.s
+        obj_lo, _ = s.bounds(self.obj)
+        bottom_below_eef = s.eef[2] - obj_lo[2]
+        xy, surf = self._target_point()
+        lo, hi = s.bounds(self.obj)
+        radius = 0.5 * float(np.max(hi[:2] - lo[:2])) + 0.02
+        start = s.pos(self.obj)[:2]
+        tallest = max(surf, travel_height(s, start, xy, radius, skip={self.obj}))
+        return float(tallest + self.cfg.clearance + bottom_below_eef)
+
+
+ROBOT_BASE_XY = np.array([-0.66, 0.0])  # LIBERO's Panda base in every scene
+
+
+def toward_base(p: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Unit horizontal vector from ``p`` toward the robot base."""
+    v = np.zeros(3)
+    v[:2] = ROBOT_BASE_XY - p[:2]
+    return v / max(float(np.linalg.norm(v)), 1e-6)
+
+
+def travel_height(scene: Scene, a: NDArray[np.float64], b: NDArray[np.float64], radius: float, skip: set[str]) -> float:
+    """Top of the tallest object / fixture within ``radius`` of the straight xy path ``a`` -> ``b``."""
+    top = 0.0
+    for n in scene.bodies:
+        if n in skip:
+            continue
+        lo, hi = scene.bounds(n)
+        if _segment_box_dist(a, b, lo[:2], hi[:2]) < radius:
+            top = max(top, float(hi[2]))
+    return top
+
+
+def _segment_box_dist(a: NDArray[np.float64], b: NDArray[np.float64], lo: NDArray[np.float64], hi: NDArray[np.float64]) -> float:
+    """Smallest distance between segment ``a``-``b`` and the 2-D box ``[lo, hi]`` (sampled)."""
+    pts = a + np.linspace(0.0, 1.0, 21)[:, None] * (b - a)
+    d = np.maximum(0.0, np.maximum(lo - pts, pts - hi))
+    return float(np.min(np.linalg.norm(d, axis=1)))
+
+
+def pitched(approach: NDArray[np.float64], closing: NDArray[np.float64]) -> NDArray[np.float64]:
+    """World rotation taking the reset (top-down) gripper to fingers along ``approach``, closing along
+    ``closing`` (unit, orthogonal): it maps world -z -> approach and world y -> closing."""
+    a = approach / np.linalg.norm(approach)
+    c = closing - a * (closing @ a)
+    c /= np.linalg.norm(c)
+    # columns: images of e_x, e_y, e_z (e_x = e_y x e_z); of +-closing, the smaller rotation
+    cands = [np.stack([np.cross(cc, -a), cc, -a], axis=1) for cc in (c, -c)]
+    return min(cands, key=lambda r: -np.trace(r))
+
+
+class Articulated(Skill):
+    """Shared state of skills acting on one joint: axis, anchor, the moving body's geoms."""
+
+    def __init__(self, expert: ScriptedExpert, goal: list[str], joint: str) -> None:
+        super().__init__(expert, goal)
+        m = self.s.model
+        self.joint = joint
+        self.jid = m.joint(joint).id
+        self.body = int(m.jnt_bodyid[self.jid])
+        collides = (m.geom_contype != 0) | (m.geom_conaffinity != 0)
+        self.jgeoms = np.flatnonzero((m.geom_bodyid == self.body) & collides)
+
+    @property
+    def axis(self) -> NDArray[np.float64]:
+        return self.s.data.xaxis[self.jid].copy()
+
+    @property
+    def anchor(self) -> NDArray[np.float64]:
+        return self.s.data.xanchor[self.jid].copy()
+
+    @property
+    def q(self) -> float:
+        return self.s.joint_qpos(self.joint)
+
+    def geom_boxes(self) -> list[tuple[NDArray[np.float64], NDArray[np.float64]]]:
+        m, d = self.s.model, self.s.data
+        out = []
+        for g in self.jgeoms:
+            r = d.geom_xmat[g].reshape(3, 3)
+            c = d.geom_xpos[g] + r @ m.geom_aabb[g][:3]
+            h = np.abs(r) @ m.geom_aabb[g][3:]
+            out.append((c - h, c + h))
+        return out
+
+
+def _fixture_joint(scene: Scene, region: str) -> str:
+    """``wooden_cabinet_1_middle_region`` -> ``wooden_cabinet_1_middle_level``; ``microwave_1`` -> its hinge."""
+    m = scene.model
+    cand = region.replace("_region", "_level")
+    if cand != region and mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, cand) >= 0:
+        return cand
+    joints = [
+        mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j)
+        for j in range(m.njnt)
+        if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) or "").startswith(region)
+        and m.jnt_type[j] in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)
+    ]
+    if len(joints) != 1:
+        raise ValueError(f"cannot tell which joint {region!r} refers to (candidates: {joints})")
+    return str(joints[0])
+
+
+class Drawer(Articulated):
+    """``Open`` / ``Close`` a drawer (slide joint). Open: a side grasp of the handle bar (fingers pointing
+    at the cabinet, closing vertically) and a pull; close: a push on the handle with the fingers closed
+    (closing horizontally, so the hand stays clear of the table and the drawers above)."""
+
+    name = "drawer"
+
+    def __init__(self, expert: ScriptedExpert, goal: list[str], joint: str | None = None) -> None:
+        super().__init__(expert, goal, joint or _fixture_joint(expert.scene, goal[1]))
+        self.opening = goal[0].lower() == "open"
+        self.phase = "pre"
+
+    @property
+    def u(self) -> NDArray[np.float64]:
+        """Unit direction in which the drawer opens (the joint's range is negative: -axis)."""
+        a = -self.axis
+        a[2] = 0.0
+        return a / np.linalg.norm(a)
+
+    def handle(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(centre, front point) of the geom that protrudes furthest along ``u`` (the handle bar)."""
+        u = self.u
+        boxes = self.geom_boxes()
+        front = [max(lo @ u, hi @ u) if u @ np.ones(3) else 0 for lo, hi in boxes]
+        front = [float(np.max([lo @ u, hi @ u])) for lo, hi in boxes]
+        lo, hi = boxes[int(np.argmax(front))]
+        c = (lo + hi) / 2
+        return c, c + u * (np.abs(hi - lo) @ np.abs(u)) / 2
+
+    def _rot(self) -> NDArray[np.float64]:
+        closing = np.array([0.0, 0.0, 1.0]) if self.opening else np.cross([0.0, 0.0, 1.0], self.u)
+        return pitched(-self.u, closing)
+
+    def act(self) -> NDArray[np.float64] | None:
+        s, x, u = self.s, self.x, self.u
+        done = s.predicate(self.goal)
+        if self.retries > self.cfg.max_retries:
+            return None
+        c, front = self.handle()
+        rot = self._rot()
+        grip = OPEN if self.opening else CLOSE
+        if self.phase in ("pre", "align") and done:
+            return None if x.yaw_error(0.0) < np.deg2rad(8) else x.move(s.eef, yaw=0.0, grip=OPEN, k=1.0)
+        if self.phase == "pre":
+            target = c + u * 0.16 + np.array([0.0, 0.0, 0.05])
+            if s.eef @ u < (c @ u) + 0.08:  # in front of / under the handle: back off along u first
+                target = s.eef + u * 0.1
+                target[2] = max(target[2], c[2] + 0.05)
+            a = x.move(target, grip=grip, rot=rot)
+            if np.linalg.norm(s.eef - target) < 0.02 and x.rot_error(rot) < np.deg2rad(10):
+                self.phase = "align"
+            return a
+        if self.phase == "align":
+            target = c + u * 0.1
+            a = x.move(target, grip=grip, rot=rot)
+            if np.linalg.norm(s.eef - target) < 0.01 and x.rot_error(rot) < np.deg2rad(6):
+                self.phase = "insert" if self.opening else "push"
+            return a
+        if self.phase == "insert":
+            target = c.copy()
+            a = x.move(target, grip=OPEN, rot=rot, k=self.cfg.k_descend)
+            if np.linalg.norm(s.eef - target) < 0.006 or (x.stalled and np.linalg.norm(s.eef - target) < 0.02):
+                self.phase = "close"
+            return a
+        if self.phase == "close":
+            a = x.move(c, grip=CLOSE, rot=rot, k=self.cfg.k_descend)
+            if s.finger_speed < self.cfg.finger_settled and x.grip_cmd_held(CLOSE) and s.width < MAX_WIDTH - 0.01:
+                self.phase = "pull" if s.width > 0.004 else "back"
+                if s.width <= 0.004:
+                    self.retries += 1
+            return a
+        if self.phase == "pull":
+            target = c + u * 0.05
+            a = x.move(target, grip=CLOSE, rot=rot)
+            if np.linalg.norm(s.eef - c) > 0.03 or s.width < 0.004:  # slipped off the handle
+                self.retries += 1
+                self.phase = "release"
+            elif done and self.q < -0.15 or (done and x.stalled):
+                self.phase = "release"
+            return a
+        if self.phase == "push":
+            target = front - u * 0.03
+            target[2] = c[2]
+            a = x.move(target, grip=CLOSE, rot=rot)
+            if done:
+                self.phase = "back"
+            elif x.stalled and np.linalg.norm(s.eef - front) > 0.04:  # lost the handle
+                self.retries += 1
+                self.phase = "back"
+            return a
+        if self.phase == "release":
+            a = x.move(s.eef, grip=OPEN, rot=rot)
+            if s.width > MAX_WIDTH - 0.01 or (s.finger_speed < self.cfg.finger_settled and x.grip_cmd_held(OPEN)):
+                self.back_target = s.eef + u * 0.1
+                self.phase = "back"
+            return a
+        if self.phase == "back":
+            if not hasattr(self, "back_target"):
+                self.back_target = s.eef + u * 0.1
+            a = x.move(self.back_target, grip=OPEN, rot=rot)
+            if np.linalg.norm(s.eef - self.back_target) < 0.02:
+                if done:
+                    self.phase = "upright"
+                else:
+                    del self.back_target
+                    self.phase = "pre"
+            return a
+        if self.phase == "upright":  # back to top-down, toward the robot (off the stretched-arm singularity)
+            target = self.back_target + toward_base(self.back_target) * 0.12
+            a = x.move(target, yaw=0.0, grip=OPEN, k=1.0)
+            if x.yaw_error(0.0) < np.deg2rad(8):
+                return None
+            return a
+        raise AssertionError(self.phase)
+
+
+class TurnKnob(Articulated):
+    """``TurnOn`` the stove: grasp the knob bar top-down at its hinge and turn the wrist (+yaw)."""
+
+    name = "turn_knob"
+    TURN = 0.9  # rad of wrist rotation per attempt (TurnOn needs the knob >= 0.5 rad)
+
+    def __init__(self, expert: ScriptedExpert, goal: list[str]) -> None:
+        m = expert.scene.model
+        joints = [
+            mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j)
+            for j in range(m.njnt)
+            if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) or "").startswith(goal[1])
+            and m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE
+        ]
+        if len(joints) != 1:
+            raise ValueError(f"cannot tell which knob turns {goal[1]!r} on (hinges: {joints})")
+        super().__init__(expert, goal, str(joints[0]))
+        self.phase = "approach"
+        self.on = goal[0].lower() == "turnon"
+
+    def _grasp(self) -> Grasp:
+        boxes = self.geom_boxes()
+        tall = max(boxes, key=lambda b: b[1][2])
+        lo, hi = tall
+        corners = np.array([[xx, yy] for xx in (lo[0], hi[0]) for yy in (lo[1], hi[1])])
+        # closing across the bar's narrow side
+        best = None
+        for yaw in np.deg2rad(np.arange(-90, 90, 7.5)):
+            cdir = _yaw_quat_rot(yaw)[:2, 1]
+            w = np.ptp(corners @ cdir)
+            cost = w + 0.002 * abs(yaw)
+            if best is None or cost < best[0]:
+                best = (cost, yaw, w)
+        anchor = self.anchor
+        pos = np.array([anchor[0], anchor[1], hi[2] - 0.012])
+        return Grasp(pos=pos, yaw=float(best[1]), width=float(best[2]))
+
+    def act(self) -> NDArray[np.float64] | None:
+        s, x, cfg = self.s, self.x, self.cfg
+        done = s.predicate(self.goal)
+        sign = float(np.sign(self.axis[2]) or 1.0) * (1.0 if self.on else -1.0)
+        if self.retries > cfg.max_retries:
+            return None
+        if self.phase in ("approach", "descend") and done:
+            return None
+        if self.phase == "approach":
+            if not hasattr(self, "g"):
+                self.g = self._grasp()
+            g = self.g
+            hover = g.pos + np.array([0.0, 0.0, cfg.hover])
+            a = x.move(hover, yaw=g.yaw, grip=OPEN)
+            if (
+                np.linalg.norm(s.eef - hover) < 0.012
+                and x.yaw_error(g.yaw) < np.deg2rad(cfg.yaw_tol_deg)
+                and s.width > MAX_WIDTH - 0.01
+            ):
+                self.phase = "descend"
+            return a
+        if self.phase == "descend":
+            a = x.move(self.g.pos, yaw=self.g.yaw, grip=OPEN, k=cfg.k_descend)
+            if np.linalg.norm(s.eef - self.g.pos) < 0.006 or (x.stalled and s.eef[2] < self.g.pos[2] + 0.02):
+                self.phase = "close"
+            return a
+        if self.phase == "close":
+            a = x.move(self.g.pos, yaw=self.g.yaw, grip=CLOSE, k=cfg.k_descend)
+            if s.finger_speed < cfg.finger_settled and x.grip_cmd_held(CLOSE) and s.width < MAX_WIDTH - 0.01:
+                self.turn_to = x.current_yaw() + sign * self.TURN
+                self.phase = "turn"
+            return a
+        if self.phase == "turn":
+            a = x.move(self.g.pos, yaw=self.turn_to, grip=CLOSE, k=cfg.k_descend)
+            if (done and abs(self.q) > 0.6) or x.yaw_error(self.turn_to) < np.deg2rad(4):
+                self.phase = "release"
+            return a
+        if self.phase == "release":
+            a = x.move(s.eef, yaw=x.current_yaw(), grip=OPEN)
+            if s.width > MAX_WIDTH - 0.01 or (s.finger_speed < cfg.finger_settled and x.grip_cmd_held(OPEN)):
+                self.up = s.eef + np.array([0.0, 0.0, 0.08])
+                self.phase = "retreat"
+            return a
+        if self.phase == "retreat":
+            a = x.move(self.up, yaw=x.current_yaw(), grip=OPEN)
+            if np.linalg.norm(s.eef - self.up) < 0.02:
+                if done:
+                    return None
+                self.retries += 1
+                del self.g
+                self.phase = "approach"
+            return a
+        raise AssertionError(self.phase)
+
+
+class Door(Articulated):
+    """``Close`` a hinged door (microwave): push its outer face along the closing arc with closed fingers."""
+
+    name = "door"
+
+    def __init__(self, expert: ScriptedExpert, goal: list[str]) -> None:
+        super().__init__(expert, goal, _fixture_joint(expert.scene, goal[1]))
+        self.phase = "pre"
+        lo, hi = self.jnt_range = expert.scene.model.jnt_range[self.jid]
+        # closed end of the range: the one nearer 0 (LIBERO doors close at 0)
+        self.q_closed = 0.0 if lo <= 0.0 <= hi else (lo if abs(lo) < abs(hi) else hi)
+
+    def geometry(self) -> tuple[NDArray[np.float64], float, float, NDArray[np.float64], NDArray[np.float64]]:
+        """(door direction d from the hinge, length, mid height, tangent t of the closing motion, hinge)."""
+        boxes = self.geom_boxes()
+        big = max(boxes, key=lambda b: float(np.prod(np.maximum(b[1] - b[0], 1e-3))))
+        lo, hi = big
+        h = self.anchor
+        pts = np.array([[xx, yy] for xx in (lo[0], hi[0]) for yy in (lo[1], hi[1])])
+        far = pts[np.argmax(np.linalg.norm(pts - h[:2], axis=1))]
+        d = np.array([*(far - h[:2]), 0.0])
+        length = float(np.linalg.norm(d))
+        d /= max(length, 1e-6)
+        sign = float(np.sign(self.q_closed - self.q) or 1.0)
+        t = sign * np.cross(self.axis, d)
+        t[2] = 0.0
+        t /= max(np.linalg.norm(t), 1e-6)
+        return d, length, float((lo[2] + hi[2]) / 2), t, h
+
+    def act(self) -> NDArray[np.float64] | None:
+        s, x = self.s, self.x
+        done = s.predicate(self.goal)
+        if self.retries > self.cfg.max_retries or (self.phase == "pre" and done):
+            return None
+        d, length, zmid, t, h = self.geometry()
+        yaw = _wrap(float(np.arctan2(d[1], d[0])) - np.pi / 2)  # closing axis along the door: hand parallel to it
+        yaw = _wrap(yaw + np.pi) if abs(yaw) > np.pi / 2 else yaw
+        contact = h + d * 0.75 * length
+        contact[2] = zmid
+        if self.phase == "pre":
+            target = contact - t * 0.06
+            high = target + np.array([0.0, 0.0, 0.15])
+            goal_pt = high if np.linalg.norm(s.eef[:2] - target[:2]) > 0.02 else target
+            a = x.move(goal_pt, yaw=yaw, grip=CLOSE)
+            if np.linalg.norm(s.eef - target) < 0.015:
+                self.phase = "push"
+            return a
+        if self.phase == "push":
+            target = contact + t * 0.03
+            a = x.move(target, yaw=yaw, grip=CLOSE)
+            if done:
+                self.back = s.eef - t * 0.08 + np.array([0.0, 0.0, 0.05])
+                self.phase = "back"
+            elif np.linalg.norm(s.eef[:2] - contact[:2]) > 0.08:  # lost the door
+                self.retries += 1
+                self.phase = "pre"
+            return a
+        if self.phase == "back":
+            a = x.move(self.back, yaw=yaw, grip=CLOSE)
+            if np.linalg.norm(s.eef - self.back) < 0.02:
+                return None
+            return a
+        raise AssertionError(self.phase)
+
+
+def _make_close(expert: ScriptedExpert, goal: list[str]) -> Skill:
+    joint = _fixture_joint(expert.scene, goal[1])
+    kind = expert.scene.model.jnt_type[expert.scene.model.joint(joint).id]
+    return Drawer(expert, goal, joint) if kind == mujoco.mjtJoint.mjJNT_SLIDE else Door(expert, goal)
+
+
+SKILLS: dict[str, Any] = {
+    "on": PickPlace,
+    "in": PickPlace,
+    "open": lambda x, g: Drawer(x, g),
+    "close": _make_close,
+    "turnon": TurnKnob,
+    "turnoff": TurnKnob,
+}
+
+
+class ScriptedExpert:
+    """Privileged expert policy bound to a B2FF LIBERO env (``gym.make(...)`` or the unwrapped env).
+
+    ``reset()`` after each ``env.reset()``; ``act(obs)`` returns a (7,) float32 action. It reads the
+    sim through ``env.unwrapped.raw_env`` (privileged), so ``obs`` is only accepted for API symmetry.
+    """
+
+    def __init__(self, env: Any, config: ExpertConfig | None = None) -> None:
+        self.env = env
+        self.cfg = config or ExpertConfig()
+        self.scene: Scene | None = None
+        self._raw_id: int | None = None
+        self.skill: Skill | None = None
+        self.reset()
+
+    # ---------------------------------------------------------------- policy API
+    def reset(self) -> None:
+        raw = getattr(self.env, "unwrapped", self.env).raw_env
+        if raw is None:
+            return
+        if id(raw) != self._raw_id:
+            self.scene = Scene(raw)
+            self._raw_id = id(raw)
+        assert self.scene is not None
+        self.goals = plan_goals(self.scene.e.parsed_problem["goal_state"])
+        self.skill = None
+        self.last_eef = self.scene.eef
+        self.speed = 1.0
+        self.grip_cmd = OPEN
+        self.grip_cmd_steps = 0
+        self.base_rot = self.scene.eef_rot
+
+    def act(self, obs: Any = None) -> NDArray[np.float32]:
+        raw = getattr(self.env, "unwrapped", self.env).raw_env
+        if self.scene is None or id(raw) != self._raw_id:
+            self.reset()
+        s = self.scene
+        assert s is not None
+        eef = s.eef
+        self.speed = float(np.linalg.norm(eef - self.last_eef))
+        self.last_eef = eef
+        a = None
+        for _ in range(len(self.goals) + 1):
+            if self.skill is None:
+                goal = next((g for g in self.goals if not s.predicate(g)), None)
+                if goal is None:
+                    a = self.hold(grip=OPEN)
+                    break
+                pre = precondition(s, goal)
+                if pre is not None and not s.predicate(pre):
+                    goal = pre
+                self.skill = make_skill(self, goal)
+            a = self.skill.act()
+            if a is not None:
+                break
+            if self.skill.retries > self.cfg.max_retries:
+                self.goals = [g for g in self.goals if g is not self.skill.goal] + [self.skill.goal]
+            self.skill = None
+        if a is None:
+            a = self.hold(grip=OPEN)
+        g = float(a[6])
+        self.grip_cmd_steps = self.grip_cmd_steps + 1 if g == self.grip_cmd else 1
+        self.grip_cmd = g
+        return np.asarray(a, dtype=np.float32)
+
+    @property
+    def phase(self) -> str:
+        return "idle" if self.skill is None else f"{self.skill.name}:{self.skill.phase}"
+
+    # ---------------------------------------------------------------- primitives
+    @property
+    def stalled(self) -> bool:
+        return self.speed < self.cfg.stall_speed
+
+    def grip_cmd_held(self, cmd: float) -> bool:
+        """The last action(s) already commanded ``cmd`` (the fingers have begun to move)."""
+        return self.grip_cmd == cmd and self.grip_cmd_steps >= 2
+
+    def yaw_error(self, yaw: float) -> float:
+        return float(np.linalg.norm(_rotvec(self._rot_target(yaw) @ self.scene.eef_rot.T)))
+
+    def _rot_target(self, yaw: float | None) -> NDArray[np.float64]:
+        if yaw is None:  # keep the current yaw, but stay top-down
+            yaw = self.current_yaw()
+        return _yaw_quat_rot(yaw) @ self.base_rot
+
+    def current_yaw(self) -> float:
+        """Yaw of the gripper about world z relative to its reset pose (0: fingers close along y)."""
+        v = self.scene.eef_rot @ self.base_rot.T @ np.array([1.0, 0.0, 0.0])
+        return float(np.arctan2(v[1], v[0]))
+
+    def move(
+        self,
+        target: NDArray[np.float64],
+        *,
+        yaw: float | None = None,
+        grip: float,
+        k: float | None = None,
+        rot: NDArray[np.float64] | None = None,
+    ) -> NDArray[np.float64]:
+        """P-control toward ``target`` (world, m) and a top-down ``yaw`` -- or the world rotation
+        ``rot`` applied to the reset pose (``pitched``); ``grip`` is the gripper command."""
+        k = self.cfg.k_pos if k is None else k
+        a = np.zeros(7)
+        a[:3] = np.clip(k * (target - self.scene.eef) / 0.05, -1.0, 1.0)
+        r_target = self._rot_target(yaw) if rot is None else rot @ self.base_rot
+        err = _rotvec(r_target @ self.scene.eef_rot.T)
+        a[3:6] = np.clip(self.cfg.k_rot * err / 0.5, -1.0, 1.0)
+        a[6] = grip
+        return a
+
+    def rot_error(self, rot: NDArray[np.float64]) -> float:
+        return float(np.linalg.norm(_rotvec(rot @ self.base_rot @ self.scene.eef_rot.T)))
+
+    def hold(self, *, grip: float) -> NDArray[np.float64]:
+        return self.move(self.scene.eef, yaw=None, grip=grip)
+
+
+def plan_goals(goal_state: list[list[str]]) -> list[list[str]]:
+    """Order the BDDL goal predicates into sub-goals: open before filling, fill before closing."""
+    goals = [list(g) for g in goal_state]
+    order = {"open": 0, "turnon": 2, "close": 3, "turnoff": 3}
+    return sorted(goals, key=lambda g: order.get(g[0].lower(), 1))
+
+
+def precondition(scene: Scene, goal: list[str]) -> list[str] | None:
+    """A sub-goal that must hold first: putting something in a drawer needs the drawer open."""
+    if goal[0].lower() == "in" and goal[2].endswith("_region"):
+        cand = goal[2].replace("_region", "_level")
+        if mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_JOINT, cand) >= 0:
+            return ["open", goal[2]]
+    return None
+
+
+def make_skill(expert: ScriptedExpert, goal: list[str]) -> Skill:
+    kind = goal[0].lower()
+    if kind not in SKILLS:
+        raise ValueError(f"no expert skill for goal predicate {goal!r}; known: {', '.join(SKILLS)}")
+    return SKILLS[kind](expert, goal)
+
+
+def run_expert_episode(
+    env: Any,
+    options: dict[str, Any],
+    *,
+    config: ExpertConfig | None = None,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Reset ``env`` (a B2FF LIBERO env, single-step actions) with ``options`` and let the expert act
+    until the episode ends. Returns success, policy steps and the last phase."""
+    obs, info = env.reset(seed=seed, options=options)
+    expert = ScriptedExpert(env, config)
+    steps, term, trunc = 0, False, False
+    while not (term or trunc):
+        obs, _, term, trunc, info = env.step(expert.act(obs))
+        steps += 1
+    return {"success": bool(term), "steps": steps, "phase": expert.phase, "info": info}

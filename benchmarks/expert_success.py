@@ -1,0 +1,110 @@
+"""Scripted-expert success per LIBERO task over its init states (issue 3, section 2).
+
+    python benchmarks/expert_success.py                       # all 40 tasks x 50 init states
+    python benchmarks/expert_success.py --suites Goal --tasks 0 7 --n-init 10
+
+Each episode is one JSONL line in ``runs/bench/expert_success.jsonl`` (resumable: finished
+(suite, task, init) triples are skipped); the per-task table is printed and written as markdown.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import time
+from pathlib import Path
+
+import tyro
+from tqdm import tqdm
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    suites: tuple[str, ...] = ("Object", "Spatial", "Goal", "Long")  # suites to sweep
+    tasks: tuple[int, ...] = ()  # task ids (empty: all tasks of each suite)
+    n_init: int = 50  # init states per task (the first n)
+    workers: int = 2  # processes (one env each)
+    out: Path = Path("runs/bench/expert_success.jsonl")  # per-episode results (resumable)
+    table: Path = Path("runs/bench/expert_success.md")  # per-task markdown table
+
+
+def _run_task(job: tuple[str, int, list[int]]) -> list[dict]:
+    from b2ff_gym.expert import run_expert_episode
+    from b2ff_gym.env import B2FFLiberoEnv
+
+    suite, task, inits = job
+    env = B2FFLiberoEnv(suite, obs_mode="state", task_id=task)
+    rows = []
+    for i in inits:
+        t0 = time.perf_counter()
+        try:
+            ep = run_expert_episode(env, {"task_id": task, "init_state_id": i})
+        except (ValueError, NotImplementedError) as err:  # a task the expert cannot do is a failure, recorded
+            ep = {"success": False, "steps": 0, "phase": f"error: {err}"}
+        rows.append(
+            {
+                "suite": suite,
+                "task_id": task,
+                "init_state_id": i,
+                "success": ep["success"],
+                "steps": ep["steps"],
+                "phase": ep["phase"],
+                "seconds": round(time.perf_counter() - t0, 3),
+            }
+        )
+    env.close()
+    return rows
+
+
+def main(args: Args) -> None:
+    from b2ff_gym.suites import get_suite, num_tasks, task_meta
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    done = {}
+    if args.out.exists():
+        for line in args.out.read_text().splitlines():
+            r = json.loads(line)
+            done[(r["suite"], r["task_id"], r["init_state_id"])] = r
+    jobs = []
+    for s in args.suites:
+        name = get_suite(s).name
+        for t in args.tasks or range(num_tasks(name)):
+            n = min(args.n_init, task_meta(name, t)["n_init_states"])
+            todo = [i for i in range(n) if (name, t, i) not in done]
+            # chunks of 10 episodes: results land often (resumable) and both workers stay busy
+            jobs += [(name, t, todo[k : k + 10]) for k in range(0, len(todo), 10)]
+    total = sum(len(j[2]) for j in jobs)
+    with open(args.out, "a") as f, mp.get_context("spawn").Pool(args.workers) as pool:
+        bar = tqdm(total=total, desc="expert episodes", unit="ep")
+        for rows in pool.imap_unordered(_run_task, jobs):
+            for r in rows:
+                f.write(json.dumps(r) + "\n")
+                done[(r["suite"], r["task_id"], r["init_state_id"])] = r
+            f.flush()
+            os.fsync(f.fileno())
+            bar.update(len(rows))
+        bar.close()
+    lines = ["| suite | task | instruction | success | episodes | mean steps | s / episode |", "|---|---|---|---|---|---|---|"]
+    for s in args.suites:
+        name = get_suite(s).name
+        for t in args.tasks or range(num_tasks(name)):
+            n = min(args.n_init, task_meta(name, t)["n_init_states"])
+            rs = [done[(name, t, i)] for i in range(n) if (name, t, i) in done]
+            if not rs:
+                continue
+            sr = sum(r["success"] for r in rs) / len(rs)
+            steps = sum(r["steps"] for r in rs) / len(rs)
+            sec = sum(r["seconds"] for r in rs) / len(rs)
+            flag = "" if sr >= 0.9 else (" (below 90%)" if sr >= 0.7 else " (DEFECT: below 70%)")
+            lines.append(
+                f"| {s} | {t} | {task_meta(name, t)['instruction']} | {sr:.0%}{flag} | {len(rs)} | {steps:.0f} | {sec:.2f} |"
+            )
+    table = "\n".join(lines)
+    print(table)
+    args.table.write_text(table + "\n")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
