@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import tyro
 
 from b2ff_gym.demo import DemoConfig, run_demo
 from b2ff_gym.demos import CollectConfig, RenderConfig
+from b2ff_gym.recoverability import LabelConfig
 
 
 @dataclass(frozen=True)
@@ -31,6 +33,7 @@ def main() -> None:
             "make-instances": MakeInstancesConfig,
             "collect-demos": CollectConfig,
             "render-demos": RenderConfig,
+            "label-instances": LabelConfig,
         },
         prog="b2ff",
     )
@@ -42,6 +45,10 @@ def main() -> None:
         from b2ff_gym.demos import collect_demos
 
         collect_demos(cmd)
+    elif isinstance(cmd, LabelConfig):
+        from b2ff_gym.recoverability import label_instances
+
+        print(json.dumps(label_instances(cmd), indent=1))
     elif isinstance(cmd, RenderConfig):
         from b2ff_gym.demos import render_demos
 

@@ -87,10 +87,10 @@ def collect_episode(
         rec["states"].append(raw.env.sim.get_state().flatten())
         rec["state"].append(obs["state"])
         rec["object_state"].append(obs["object_state"])
-        a = expert.act(obs).astype(np.float64)
+        a = expert.act(obs)  # float32: what is stored is exactly what runs, so states replay bitwise
         executed = a.copy()
         if noise_std > 0:
-            executed[:6] = np.clip(a[:6] + rng.normal(0.0, noise_std, 6), -1.0, 1.0)
+            executed[:6] = np.clip(a[:6] + rng.normal(0.0, noise_std, 6), -1.0, 1.0).astype(np.float32)
         obs, r, term, trunc, info = env.step(executed)
         rec["actions"].append(a)
         rec["executed_actions"].append(executed)

@@ -24,6 +24,8 @@ from numpy.typing import NDArray
 from b2ff_gym import inject
 
 OPEN, CLOSE = -1.0, 1.0  # LIBERO gripper command convention
+DOWN = np.array([0.0, 0.0, -1.0])
+COLLISION_GROUP = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)  # robosuite: collision geoms in group 0
 MAX_WIDTH = 0.078  # m: Panda finger opening (sum of the two finger joints)
 
 
@@ -44,6 +46,9 @@ class ExpertConfig:
     finger_settled: float = 0.004  # rad/s-ish: finger joint speed below which the gripper has settled
     max_retries: int = 6  # re-grasps of one sub-goal before the expert moves on
     hold_tol: float = 0.03  # m: the object counts as held while it stays this close to its grasp offset
+
+
+_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
 
 
 def _yaw_quat_rot(yaw: float) -> NDArray[np.float64]:
@@ -110,15 +115,15 @@ class Scene:
         return float(np.max(np.abs(self.data.qvel[self.finger_dof])))
 
     # ---------------------------------------------------------------- geometry
+    def geom_corners(self, g: int) -> NDArray[np.float64]:
+        """(8, 3) world corners of collision geom ``g``'s local bounding box."""
+        aabb = self.model.geom_aabb[g]
+        local = aabb[:3] + _SIGNS * aabb[3:]
+        return self.data.geom_xpos[g] + local @ self.data.geom_xmat[g].reshape(3, 3).T
+
     def corners(self, name: str) -> NDArray[np.float64]:
         """(8 G, 3) world corners of the collision-geom boxes of object / fixture ``name``."""
-        out = []
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
-        for g in self.geoms[name]:
-            aabb = self.model.geom_aabb[g]
-            local = aabb[:3] + signs * aabb[3:]
-            rot = self.data.geom_xmat[g].reshape(3, 3)
-            out.append(self.data.geom_xpos[g] + local @ rot.T)
+        out = [self.geom_corners(g) for g in self.geoms[name]]
         return np.concatenate(out) if out else np.zeros((0, 3))
 
     def bounds(self, name: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -138,8 +143,8 @@ class Scene:
         """Height of the first collision surface below ``(x, y, z0)``, skipping bodies in ``exclude``."""
         start = np.array([xy[0], xy[1], z0])
         gid = np.zeros(1, dtype=np.int32)
-        for _ in range(20):
-            dist = mujoco.mj_ray(self.model, self.data, start, np.array([0.0, 0.0, -1.0]), None, 1, -1, gid)
+        for _ in range(50):
+            dist = mujoco.mj_ray(self.model, self.data, start, DOWN, COLLISION_GROUP, 1, -1, gid)
             if dist < 0:
                 return 0.0
             hit = start[2] - dist
@@ -221,9 +226,7 @@ class PickPlace(Skill):
             w_along = np.ptp(pts[:, :2] @ along[:2])
             cands: list[tuple[NDArray[np.float64], float, float]] = []
             if w_close < MAX_WIDTH - 0.012:
-                if height > 0.12:  # tall (bottles): below the neck, so it is carried low enough to reach
-                    z = hi[2] - 0.45 * height
-                elif height > 0.045:
+                if height > 0.045:
                     z = max(lo[2] + 0.012, hi[2] - 0.03)
                 else:
                     z = lo[2] + min(0.012, height / 2)
@@ -250,19 +253,24 @@ class PickPlace(Skill):
         return best[1]
 
     def _collision_cost(self, p: NDArray[np.float64], yaw: float, others: list[str]) -> float:
-        """How much of other bodies lies inside the hand's box at grasp pose ``p`` (App.: ~±10.5 cm on y)."""
+        """Overlap of other bodies' collision boxes with the hand and the open fingers at grasp pose ``p``.
+
+        Boxes in the eef frame, from LIBERO's Panda collision geoms: hand x -0.03..0.04, y +-0.105,
+        z 0.024..0.126; pads +-0.009 in x, travelling along y up to the full opening.
+        """
         rot = _yaw_quat_rot(yaw)
+        hand = (np.array([-0.035, -0.11, 0.02]), np.array([0.045, 0.11, 0.14]))
+        fingers = (np.array([-0.012, -0.05, -0.008]), np.array([0.012, 0.05, 0.03]))
         cost = 0.0
         for n in others:
-            pts = self.s.corners(n)
-            if len(pts) == 0:
-                continue
-            local = (pts - p) @ rot
-            inside = (np.abs(local[:, 0]) < 0.045) & (np.abs(local[:, 1]) < 0.105) & (local[:, 2] > -0.01)
-            # fingers: the part that goes down to the grasp height
-            fingers = (np.abs(local[:, 0]) < 0.02) & (np.abs(local[:, 1]) < 0.06) & (local[:, 2] > -0.02)
-            cost += 0.5 * inside.mean() + 2.0 * fingers.mean()
-        return cost
+            for g in self.s.geoms[n]:
+                c = self.s.geom_corners(g)
+                local = (c - p) @ rot
+                lo, hi = local.min(0), local.max(0)
+                for (blo, bhi), wgt in ((hand, 1.0), (fingers, 4.0)):
+                    ov = np.clip(np.minimum(hi, bhi) - np.maximum(lo, blo), 0.0, None)
+                    cost += wgt * float(np.prod(ov)) / float(np.prod(bhi - blo))
+        return 20.0 * cost
 
     def _holding(self) -> bool:
         if self.hold_offset is None or self.s.width < 0.004:
@@ -352,7 +360,11 @@ class PickPlace(Skill):
             place_z = surf + cfg.drop_gap + bottom_below_eef
             target = np.array([*(s.eef[:2] + err_xy), place_z])
             a = x.move(target, yaw=None, grip=CLOSE, k=cfg.k_descend)
-            if abs(s.eef[2] - place_z) < 0.008 or (x.stalled and s.eef[2] < place_z + 0.04):
+            if (
+                abs(s.eef[2] - place_z) < 0.008
+                or (x.stalled and s.eef[2] < place_z + 0.15)  # resting on something (a rim, a wall): drop
+                or (self.goal[0].lower() == "in" and s.predicate(self.goal))
+            ):
                 self.phase = "release"
             return a
         if self.phase == "release":
@@ -396,14 +408,19 @@ def toward_base(p: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def travel_height(scene: Scene, a: NDArray[np.float64], b: NDArray[np.float64], radius: float, skip: set[str]) -> float:
-    """Top of the tallest object / fixture within ``radius`` of the straight xy path ``a`` -> ``b``."""
+    """Highest collision surface under the xy path ``a`` -> ``b`` widened by ``radius`` (ray casts)."""
+    exclude = set(scene.robot_bodies)
+    for n in skip:
+        exclude |= set(int(v) for v in scene.bodies.get(n, []))
+    d = b - a
+    n = np.array([-d[1], d[0]]) / max(float(np.linalg.norm(d)), 1e-6)
+    along = d / max(float(np.linalg.norm(d)), 1e-6)
     top = 0.0
-    for n in scene.bodies:
-        if n in skip:
-            continue
-        lo, hi = scene.bounds(n)
-        if _segment_box_dist(a, b, lo[:2], hi[:2]) < radius:
-            top = max(top, float(hi[2]))
+    for t in np.linspace(0.0, 1.0, max(2, int(np.linalg.norm(d) / 0.02) + 1)):
+        for off in (-radius, -radius / 2, 0.0, radius / 2, radius):
+            for ext in (-radius, 0.0, radius) if t in (0.0, 1.0) else (0.0,):
+                p = a + t * d + off * n + ext * along
+                top = max(top, scene.surface_z(p, exclude))
     return top
 
 
@@ -570,7 +587,7 @@ class Drawer(Articulated):
         if self.phase == "release":
             a = x.move(s.eef, grip=OPEN, rot=rot)
             if s.width > MAX_WIDTH - 0.01 or (s.finger_speed < self.cfg.finger_settled and x.grip_cmd_held(OPEN)):
-                self.back_target = s.eef + u * 0.1
+                self.back_target = s.eef + u * 0.06
                 self.phase = "back"
             return a
         if self.phase == "back":
@@ -579,14 +596,18 @@ class Drawer(Articulated):
             a = x.move(self.back_target, grip=OPEN, rot=rot)
             if np.linalg.norm(s.eef - self.back_target) < 0.02:
                 if done:
-                    self.phase = "upright"
+                    self.phase = "home"
                 else:
                     del self.back_target
                     self.phase = "pre"
             return a
-        if self.phase == "upright":  # back to top-down, toward the robot (off the stretched-arm singularity)
-            target = self.back_target + toward_base(self.back_target) * 0.12
-            a = x.move(target, yaw=0.0, grip=OPEN, k=1.0)
+        if self.phase == "home":  # toward the reset pose first: turning upright out here stretches the arm
+            a = x.move(x.home, grip=OPEN, rot=rot)
+            if np.linalg.norm(s.eef - x.home) < 0.05:
+                self.phase = "upright"
+            return a
+        if self.phase == "upright":  # back to top-down before the next skill
+            a = x.move(x.home, yaw=0.0, grip=OPEN, k=1.0)
             if x.yaw_error(0.0) < np.deg2rad(8):
                 return None
             return a
@@ -797,6 +818,7 @@ class ScriptedExpert:
         self.grip_cmd = OPEN
         self.grip_cmd_steps = 0
         self.base_rot = self.scene.eef_rot
+        self.home = self.scene.eef  # the reset pose: comfortable, far from the stretched-arm singularity
 
     def act(self, obs: Any = None) -> NDArray[np.float32]:
         raw = getattr(self.env, "unwrapped", self.env).raw_env

@@ -1,0 +1,97 @@
+"""``b2ff collect-demos``: HDF5 round trip, replayable states, noise labels, resume after a kill."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from b2ff_gym.demos import CollectConfig, _plan_attempts, collect_demos, load_demos
+
+TASK = ("Spatial", 0)
+
+
+def _cfg(out: Path, **kw) -> CollectConfig:
+    return CollectConfig(suites=(TASK[0],), tasks=(TASK[1],), n_demos=2, workers=1, out=out, **kw)
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos")
+    collect_demos(_cfg(out, noise_levels=(0.0, 0.1)))
+    return out
+
+
+def test_hdf5_layout_and_round_trip(collected, cached_env):
+    path = collected / f"{TASK[0]}.hdf5"
+    demos = load_demos(path)
+    assert sorted(demos) == ["demo_00_00_0", "demo_00_01_0"]
+    with h5py.File(path, "r") as f:
+        assert f["data"].attrs["n_demos"] == 2 and f["data"].attrs["total"] > 0
+    for key, d in demos.items():
+        t = d["attrs"]["num_samples"]
+        assert d["actions"].shape == (t, 7) and d["actions"].dtype == np.float32
+        assert d["executed_actions"].shape == (t, 7)
+        assert d["obs/state"].shape == (t, 16)
+        assert d["states"].ndim == 2 and len(d["states"]) == t
+        assert d["dones"][-1] and not d["dones"][:-1].any()
+        assert d["attrs"]["instruction"] == "pick up the black bowl between the plate and the ramekin and place it on the plate"
+    clean, noisy = demos["demo_00_00_0"], demos["demo_00_01_0"]
+    assert clean["attrs"]["noise_std"] == 0.0 and noisy["attrs"]["noise_std"] == 0.1
+    np.testing.assert_array_equal(clean["actions"], clean["executed_actions"])
+    arm = noisy["executed_actions"][:, :6] - noisy["actions"][:, :6]
+    assert 0.05 < arm[np.abs(noisy["executed_actions"][:, :6]) < 1].std() < 0.15  # DART: label = clean action
+    # the recorded states are the ones the executed actions produce (replay from the init state)
+    env = cached_env(f"B2FFLibero-{TASK[0]}-v0", obs_mode="state", task_id=TASK[1])
+    env.reset(seed=0, options={"init_state_id": 1})
+    sim = env.unwrapped.raw_env.env.sim
+    for t in range(20):
+        np.testing.assert_array_equal(sim.get_state().flatten(), noisy["states"][t])
+        env.step(noisy["executed_actions"][t])
+
+
+def test_plan_refills_failed_init_states():
+    cfg = CollectConfig(n_demos=3, noise_levels=(0.0,), refill_noise=0.05)
+    s = lambda ok: {"success": ok}  # noqa: E731
+    done = {(0, 0, 0): s(True), (0, 1, 0): s(False)}
+    assert [a[:2] for a in _plan_attempts(cfg, "Spatial", 0, done)] == [(2, 0), (3, 0)]  # 2 still missing
+    done.update({(0, i, 0): s(i != 1) for i in range(50)})
+    plan = _plan_attempts(cfg, "Spatial", 0, done)
+    assert plan == []  # 49 successes >= 3
+    cfg = CollectConfig(n_demos=50)
+    plan = _plan_attempts(cfg, "Spatial", 0, done)
+    assert plan[0][:3] == (1, 1, 0.05)  # pass 1 retries the failed init state first, with noise
+
+
+@pytest.mark.slow
+@pytest.mark.ci_slow
+def test_killed_collection_resumes_to_the_same_demos(collected, tmp_path):
+    """SIGKILL the CLI once the first demo is on disk; every file left is readable; a rerun ends
+    with exactly the demos of an uninterrupted run."""
+    out = tmp_path / "resumed"
+    cmd = [sys.executable, "-m", "b2ff_gym.cli", "collect-demos", "--suites", TASK[0], "--tasks", str(TASK[1]),
+           "--n-demos", "2", "--workers", "1", "--noise-levels", "0", "0.1", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    shards = out / "shards" / TASK[0]
+    t0 = time.time()
+    while not list(shards.glob("*.json")) and time.time() - t0 < 120:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    for p in shards.glob("*.hdf5"):
+        with h5py.File(p, "r") as f:  # complete or absent, never half-written
+            assert len(f.keys()) == 1
+    assert not (out / f"{TASK[0]}.hdf5").exists() or h5py.File(out / f"{TASK[0]}.hdf5", "r")
+    collect_demos(_cfg(out, noise_levels=(0.0, 0.1)))
+    a, b = load_demos(collected / f"{TASK[0]}.hdf5"), load_demos(out / f"{TASK[0]}.hdf5")
+    assert a.keys() == b.keys()
+    for k in a:
+        for name in ("actions", "executed_actions", "states", "obs/state", "obs/object_state"):
+            np.testing.assert_array_equal(a[k][name], b[k][name])

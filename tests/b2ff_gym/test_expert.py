@@ -1,0 +1,80 @@
+"""Scripted expert: per-task success on a sample of every suite, and recovery after each failure type.
+
+The full sweep (40 tasks x 50 init states) is ``benchmarks/expert_success.py``; here a sample that
+covers every skill (pick-place into a basket / onto a plate / onto a cabinet, drawer, stove knob).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from b2ff_gym.expert import ExpertConfig, ScriptedExpert, make_skill, plan_goals, run_expert_episode
+from b2ff_gym.recoverability import expert_recovers
+
+# (suite, task, init states): one task per skill; every suite is represented
+SAMPLE = [
+    ("Object", 0, (0, 7)),  # in basket (floor scene)
+    ("Spatial", 0, (0, 11)),  # bowl on plate
+    ("Goal", 0, (0,)),  # open the middle drawer (side grasp + pull)
+    ("Goal", 7, (0,)),  # turn on the stove (grasp the knob, turn the wrist)
+    ("Goal", 2, (0,)),  # wine bottle on top of the cabinet (carry over tall fixtures)
+    ("Long", 7, (0,)),  # two objects into the basket: a sequence of sub-goals
+]
+
+
+@pytest.mark.parametrize(("suite", "task", "inits"), SAMPLE, ids=[f"{s}-{t}" for s, t, _ in SAMPLE])
+def test_expert_solves_task(cached_env, suite, task, inits):
+    env = cached_env(f"B2FFLibero-{suite}-v0", obs_mode="state", task_id=task)
+    for i in inits:
+        ep = run_expert_episode(env, {"init_state_id": i})
+        assert ep["success"], f"{suite} task {task} init {i}: ended in phase {ep['phase']} after {ep['steps']} steps"
+        assert ep["info"]["is_success"]
+
+
+def test_expert_actions_are_valid_and_deterministic(cached_env):
+    env = cached_env("B2FFLibero-Spatial-v0", obs_mode="state", task_id=0)
+    runs = []
+    for _ in range(2):
+        obs, _ = env.reset(seed=0, options={"init_state_id": 3})
+        ex = ScriptedExpert(env)
+        acts = []
+        for _ in range(40):
+            a = ex.act(obs)
+            assert a.shape == (7,) and a.dtype == np.float32 and np.all(np.abs(a) <= 1.0)
+            acts.append(a)
+            obs, *_ = env.step(a)
+        runs.append(np.stack(acts))
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+# one instance per failure type, injected while the expert is still working (its episodes are short)
+FAILURES = [
+    ("Spatial", 0, {"type": "gripper_xy", "bin": 1, "step": 40}),
+    ("Spatial", 0, {"type": "object_xy", "bin": 2, "step": 40}),
+    ("Spatial", 0, {"type": "object_laydown", "bin": 1, "step": 5}),
+    ("Goal", 7, {"type": "gripper_xy", "bin": 2, "step": 50}),
+]
+
+
+@pytest.mark.parametrize(("suite", "task", "failure"), FAILURES, ids=[f"{s}-{t}-{f['type']}" for s, t, f in FAILURES])
+def test_expert_recovers_after_failure(cached_env, suite, task, failure):
+    env = cached_env(f"B2FFLibero-{suite}-Inject-v0", obs_mode="state", task_id=task)
+    res = expert_recovers(env, {"suite": suite, "task_id": task, "init_state_id": 0, "failure": failure})
+    assert res["injected"], "the failure was not injected: the check would be vacuous"
+    assert res["success"], res
+
+
+def test_goal_planning_orders_subgoals():
+    goals = plan_goals([["close", "white_cabinet_1_bottom_region"], ["in", "akita_black_bowl_1", "white_cabinet_1_bottom_region"]])
+    assert [g[0] for g in goals] == ["in", "close"]  # fill the drawer before closing it
+    goals = plan_goals([["turnon", "flat_stove_1"], ["on", "moka_pot_1", "flat_stove_1_cook_region"]])
+    assert goals[0][0] == "on"
+
+
+def test_unknown_predicate_raises_with_known_ones(cached_env):
+    env = cached_env("B2FFLibero-Spatial-v0", obs_mode="state", task_id=0)
+    env.reset(seed=0)
+    ex = ScriptedExpert(env, ExpertConfig())
+    with pytest.raises(ValueError, match="no expert skill for goal predicate.*known: on, in"):
+        make_skill(ex, ["levitate", "akita_black_bowl_1"])
