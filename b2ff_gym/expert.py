@@ -35,6 +35,7 @@ class ExpertConfig:
 
     k_pos: float = 2.0  # P gain on (target - eef) / 0.05 m, clipped to [-1, 1] (OSC delta scale 5 cm)
     k_descend: float = 1.5  # gentler gain on descents and placements
+    k_lift: float = 1.0  # gentle lift: a fast one shakes thin boxes out of the fingers
     k_rot: float = 1.5  # P gain on the rotation-vector error / 0.5 rad
     xy_tol: float = 0.008  # m: pre-grasp / transport xy tolerance
     z_tol: float = 0.012  # m
@@ -341,7 +342,7 @@ class PickPlace(Skill):
         if self.phase == "lift":
             target = s.eef.copy()
             target[2] = self.lift_z
-            a = x.move(target, yaw=self.grasp.yaw if self.grasp else None, grip=CLOSE)
+            a = x.move(target, yaw=self.grasp.yaw if self.grasp else None, grip=CLOSE, k=self.cfg.k_lift)
             if s.eef[2] > self.lift_z - 0.015:
                 self.phase = "carry"
             return a
