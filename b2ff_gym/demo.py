@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from b2ff_gym.failures import FAILURE_TYPES
 
-DEMO_POLICIES = ("zero", "random")
+DEMO_POLICIES = ("expert", "zero", "random")
 
 
 @dataclass(frozen=True)
@@ -30,10 +30,10 @@ class DemoConfig:
     suite: str = "Goal"  # Object, Spatial, Goal or Long
     task_id: int = 1  # a pick-and-place task, so both object failure types apply
     episodes: int = 3  # cycles through gripper_xy, object_xy, object_laydown
-    policy: str = "random"  # "zero" (hold still) or "random" (seeded small random actions)
+    policy: str = "expert"  # "expert" (the privileged scripted expert: it recovers), "zero" or "random"
     action_chunk: int = 10  # sim steps per decision (one rendered frame per chunk)
-    horizon: int = 150  # sim steps per episode (shorter than the suite's limit: it is a demo)
-    failure_step: int = 40  # sim step of the injection
+    horizon: int = 300  # sim steps per episode (the Goal suite's limit)
+    failure_step: int = 10  # sim step of the injection (before the expert reaches the bowl)
     seed: int = 0
     out: Path = Path("runs/demo")  # where MP4s and summary.json are written
 
@@ -54,7 +54,13 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     if cfg.policy not in DEMO_POLICIES:
         raise ValueError(f"policy {cfg.policy!r} is not one of {', '.join(DEMO_POLICIES)}")
     cfg.out.mkdir(parents=True, exist_ok=True)
-    env = gym.make(f"B2FFLibero-{cfg.suite}-Inject-v0", action_chunk=cfg.action_chunk, horizon=cfg.horizon)
+    expert = cfg.policy == "expert"
+    if expert:  # closed loop at every sim step; a frame only at decision points (rendering is slow)
+        env = gym.make(
+            f"B2FFLibero-{cfg.suite}-Inject-v0", horizon=cfg.horizon, obs_mode="state", render_mode="rgb_array"
+        )
+    else:
+        env = gym.make(f"B2FFLibero-{cfg.suite}-Inject-v0", action_chunk=cfg.action_chunk, horizon=cfg.horizon)
     rng = np.random.default_rng(cfg.seed)
     episodes = []
     for k in tqdm(range(cfg.episodes), desc="demo episodes"):
@@ -63,8 +69,23 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         obs, info = env.reset(
             seed=cfg.seed + k, options={"task_id": cfg.task_id, "failure": {"type": ftype, "step": cfg.failure_step}}
         )
-        frames = [np.concatenate([obs["agentview_image"], obs["wrist_image"]], axis=1)]
         done = False
+        if not expert:
+            frames = [np.concatenate([obs["agentview_image"], obs["wrist_image"]], axis=1)]
+        if expert:
+            from b2ff_gym.expert import ScriptedExpert
+
+            policy = ScriptedExpert(env)
+            raw = env.unwrapped
+            cams = (raw.cameras["agentview_image"], raw.cameras["wrist_image"])
+            frames = [np.concatenate([raw._render_camera(c) for c in cams], axis=1)]
+            t = 0
+            while not done:
+                obs, _, terminated, truncated, info = env.step(policy.act(obs))
+                t += 1
+                done = terminated or truncated
+                if t % cfg.action_chunk == 0 or done:
+                    frames.append(np.concatenate([raw._render_camera(c) for c in cams], axis=1))
         while not done:
             obs, _, terminated, truncated, info = env.step(_policy_chunk(cfg.policy, rng, cfg.action_chunk))
             frames.append(np.concatenate([obs["agentview_image"], obs["wrist_image"]], axis=1))

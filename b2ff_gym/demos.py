@@ -225,8 +225,10 @@ def collect_demos(cfg: CollectConfig) -> list[Path]:
             jobs = []
             for t in tasks:
                 todo = _plan_attempts(cfg, suite, t, done)
-                for k in range(0, len(todo), 10):  # chunks of 10 attempts: results land often
-                    jobs.append({"suite": suite, "task_id": t, "out": str(cfg.out), "attempts": todo[k : k + 10]})
+                # chunks of <= 10 attempts (one env build each): results land often, every worker has work
+                size = min(10, max(1, -(-len(todo) // max(1, cfg.workers))))
+                for k in range(0, len(todo), size):
+                    jobs.append({"suite": suite, "task_id": t, "out": str(cfg.out), "attempts": todo[k : k + size]})
             total = sum(len(j["attempts"]) for j in jobs)
             if total == 0:
                 break

@@ -27,6 +27,7 @@ OPEN, CLOSE = -1.0, 1.0  # LIBERO gripper command convention
 DOWN = np.array([0.0, 0.0, -1.0])
 COLLISION_GROUP = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)  # robosuite: collision geoms in group 0
 MAX_WIDTH = 0.078  # m: Panda finger opening (sum of the two finger joints)
+EMPTY_WIDTH = 0.002  # m: fingers closed this far hold nothing (a bowl rim wall is ~4 mm)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +50,10 @@ class ExpertConfig:
     hold_tol: float = 0.03  # m: the object counts as held while it stays this close to its grasp offset
 
 
+_HAND_BOXES = (
+    (np.array([-0.035, -0.11, 0.02]), np.array([0.045, 0.11, 0.14]), 1.0),  # hand
+    (np.array([-0.012, -0.05, -0.008]), np.array([0.012, 0.05, 0.03]), 4.0),  # open fingers
+)
 _SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
 
 
@@ -209,8 +214,26 @@ class PickPlace(Skill):
             xy = (lo[:2] + hi[:2]) / 2
         else:
             xy = s.site(self.target)[:2]
+            joint = self.target.replace("_region", "_level")
+            if mujoco.mj_name2id(s.model, mujoco.mjtObj.mjOBJ_JOINT, joint) >= 0:
+                xy = self._drawer_opening(joint, xy)
         exclude = set(int(b) for b in s.bodies[self.obj]) | s.robot_bodies
         return xy, s.surface_z(xy, exclude)
+
+    def _drawer_opening(self, joint: str, site_xy: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Centre of the part of an open drawer that sticks out of the cabinet (the region site is the
+        drawer's centre, partly under the drawer above)."""
+        s = self.s
+        jid = s.model.joint(joint).id
+        u = -s.data.xaxis[jid][:2]
+        u /= np.linalg.norm(u)
+        body = s.model.jnt_bodyid[jid]
+        geoms = [g for g in range(s.model.ngeom) if s.model.geom_bodyid[g] == body and s.model.geom_contype[g]]
+        proj = np.concatenate([s.geom_corners(g)[:, :2] @ u for g in geoms])
+        front = float(np.sort(proj)[-9]) if len(proj) > 16 else float(proj.max())  # skip the handle bar
+        opened = -s.joint_qpos(joint)
+        along = 0.5 * ((front - opened) + (front - 0.015))
+        return site_xy + (along - site_xy @ u) * u
 
     def _plan_grasp(self) -> Grasp:
         s, cfg = self.s, self.cfg
@@ -218,24 +241,38 @@ class PickPlace(Skill):
         lo, hi = pts.min(0), pts.max(0)
         height = hi[2] - lo[2]
         center = (lo + hi) / 2
-        others = [n for n in s.bodies if n != self.obj]
+        others = np.array([s.geom_corners(g) for n in s.bodies if n != self.obj for g in s.geoms[n]])
         best: tuple[float, Grasp] | None = None
+        hollow = self._hollow(center, hi[2], height)
+        # grasp height: near the top of tall objects, mid-height of flat ones
+        z_sec = max(lo[2] + 0.012, hi[2] - 0.03) if height > 0.045 else lo[2] + min(0.012, height / 2)
+        # the object's cross-section at that height (a moka pot's lid, not its handle and spout)
+        per_geom = [s.geom_corners(g) for g in s.geoms[self.obj]]
+        per_geom_arr = np.array(per_geom)
+        sec = [c for c in per_geom if c[:, 2].min() <= z_sec + 0.01 and c[:, 2].max() >= z_sec - 0.01]
+        sec_pts = np.concatenate(sec) if sec else pts
         for yaw in np.deg2rad(np.arange(-90, 90, 7.5)):
             close_dir = _yaw_quat_rot(yaw) @ np.array([0.0, 1.0, 0.0])
             along = _yaw_quat_rot(yaw) @ np.array([1.0, 0.0, 0.0])
             w_close = np.ptp(pts[:, :2] @ close_dir[:2])
             w_along = np.ptp(pts[:, :2] @ along[:2])
             cands: list[tuple[NDArray[np.float64], float, float]] = []
-            if w_close < MAX_WIDTH - 0.012:
-                if height > 0.045:
-                    z = max(lo[2] + 0.012, hi[2] - 0.03)
-                else:
-                    z = lo[2] + min(0.012, height / 2)
-                mid = (pts[:, :2] @ close_dir[:2]).min() + w_close / 2
-                mida = (pts[:, :2] @ along[:2]).min() + w_along / 2
-                xy = mid * close_dir[:2] + mida * along[:2]
-                cands.append((np.array([xy[0], xy[1], z]), w_close, 0.0))
-            else:  # wide (bowl, plate, mug): grasp the rim wall across the closing direction
+            pc, pa = sec_pts[:, :2] @ close_dir[:2], sec_pts[:, :2] @ along[:2]
+            if np.ptp(pc) < MAX_WIDTH - 0.012:
+                xy = (pc.min() + np.ptp(pc) / 2) * close_dir[:2] + (pa.min() + np.ptp(pa) / 2) * along[:2]
+                cands.append((np.array([xy[0], xy[1], z_sec]), float(np.ptp(pc)), 0.0))
+            if len(per_geom) > 1:  # multi-part objects: one part (a handle, a wall, a body) between the fingers
+                for gi, c in enumerate(per_geom):
+                    gh = np.ptp(c[:, 2])
+                    wc, gc, ga = np.ptp(c[:, :2] @ close_dir[:2]), c[:, :2] @ close_dir[:2], c[:, :2] @ along[:2]
+                    if gh < 0.015 or wc > MAX_WIDTH - 0.012 or np.ptp(ga) < 0.01:
+                        continue
+                    xy = (gc.min() + wc / 2) * close_dir[:2] + (ga.min() + np.ptp(ga) / 2) * along[:2]
+                    z = c[:, 2].max() - min(0.02, gh / 2)
+                    p = np.array([xy[0], xy[1], z])
+                    own = per_geom_arr[np.arange(len(per_geom)) != gi]
+                    cands.append((p, float(wc), 0.01 + self._finger_self_cost(p, yaw, wc, own)))
+            if hollow and w_close >= MAX_WIDTH - 0.012:  # wide (bowl, plate, mug): grasp the rim wall across the closing direction
                 z = hi[2] - min(0.02, max(0.006, height * 0.4))
                 for sgn in (-1.0, 1.0):
                     proj = pts[:, :2] @ close_dir[:2]
@@ -253,28 +290,44 @@ class PickPlace(Skill):
         self.grasp_obj_pos = center
         return best[1]
 
-    def _collision_cost(self, p: NDArray[np.float64], yaw: float, others: list[str]) -> float:
-        """Overlap of other bodies' collision boxes with the hand and the open fingers at grasp pose ``p``.
-
-        Boxes in the eef frame, from LIBERO's Panda collision geoms: hand x -0.03..0.04, y +-0.105,
-        z 0.024..0.126; pads +-0.009 in x, travelling along y up to the full opening.
-        """
-        rot = _yaw_quat_rot(yaw)
-        hand = (np.array([-0.035, -0.11, 0.02]), np.array([0.045, 0.11, 0.14]))
-        fingers = (np.array([-0.012, -0.05, -0.008]), np.array([0.012, 0.05, 0.03]))
+    def _collision_cost(self, p: NDArray[np.float64], yaw: float, others: NDArray[np.float64]) -> float:
+        """Overlap of other bodies' collision boxes ``others`` (G, 8, 3) with the hand and the open
+        fingers at grasp pose ``p``. Boxes in the eef frame, from LIBERO's Panda collision geoms: hand
+        x -0.03..0.04, y +-0.105, z 0.024..0.126; pads +-0.009 in x, travelling along y."""
+        if len(others) == 0:
+            return 0.0
+        local = (others - p) @ _yaw_quat_rot(yaw)
+        lo, hi = local.min(1), local.max(1)
         cost = 0.0
-        for n in others:
-            for g in self.s.geoms[n]:
-                c = self.s.geom_corners(g)
-                local = (c - p) @ rot
-                lo, hi = local.min(0), local.max(0)
-                for (blo, bhi), wgt in ((hand, 1.0), (fingers, 4.0)):
-                    ov = np.clip(np.minimum(hi, bhi) - np.maximum(lo, blo), 0.0, None)
-                    cost += wgt * float(np.prod(ov)) / float(np.prod(bhi - blo))
+        for blo, bhi, wgt in _HAND_BOXES:
+            ov = np.clip(np.minimum(hi, bhi) - np.maximum(lo, blo), 0.0, None)
+            cost += wgt * float(np.prod(ov, axis=1).sum()) / float(np.prod(bhi - blo))
         return 20.0 * cost
 
+    def _hollow(self, center: NDArray[np.float64], top: float, height: float) -> bool:
+        """Open from above (bowl, mug, plate): a ray down the middle meets the object well below its top."""
+        mine = set(int(b) for b in self.s.bodies[self.obj])
+        hit = self.s.surface_z(center[:2], exclude=set(range(self.s.model.nbody)) - mine, z0=top + 0.05)
+        return hit < top - 0.35 * height
+
+    @staticmethod
+    def _finger_self_cost(p: NDArray[np.float64], yaw: float, width: float, others: NDArray[np.float64]) -> float:
+        """Overlap of the two open finger pads (either side of a grasped part) with the object's other
+        parts ``others`` (G, 8, 3)."""
+        if len(others) == 0:
+            return 0.0
+        local = (others - p) @ _yaw_quat_rot(yaw)
+        lo, hi = local.min(1), local.max(1)
+        cost = 0.0
+        for sgn in (-1.0, 1.0):
+            y0 = sgn * (width / 2 + 0.012)
+            blo, bhi = np.array([-0.011, y0 - 0.01, -0.008]), np.array([0.011, y0 + 0.01, 0.03])
+            ov = np.clip(np.minimum(hi, bhi) - np.maximum(lo, blo), 0.0, None)
+            cost += 20.0 * float(np.prod(ov, axis=1).sum()) / float(np.prod(bhi - blo))
+        return cost
+
     def _holding(self) -> bool:
-        if self.hold_offset is None or self.s.width < 0.004:
+        if self.hold_offset is None or self.s.width < EMPTY_WIDTH:
             return False
         return bool(np.linalg.norm(self.s.pos(self.obj) - self.s.eef - self.hold_offset) < self.cfg.hold_tol)
 
@@ -295,7 +348,7 @@ class PickPlace(Skill):
             return None  # already satisfied (e.g. the failure put it there): nothing to do
         if self.phase == "approach":
             obj_c = (np.add(*s.bounds(self.obj))) / 2
-            if self.grasp is None or np.linalg.norm(obj_c - self.grasp_obj_pos) > 0.01:
+            if self.grasp is None or np.linalg.norm(obj_c - self.grasp_obj_pos) > 0.02:
                 self.grasp = self._plan_grasp()
                 self.travel_z = max(
                     self.grasp.pos[2] + cfg.hover,
@@ -332,7 +385,7 @@ class PickPlace(Skill):
             assert g is not None
             a = x.move(g.pos, yaw=g.yaw, grip=CLOSE, k=cfg.k_descend)
             if s.width < MAX_WIDTH - 0.01 and s.finger_speed < cfg.finger_settled and x.grip_cmd_held(CLOSE):
-                if s.width < 0.004:  # closed on nothing
+                if s.width < EMPTY_WIDTH:  # closed on nothing
                     self._restart()
                 else:
                     self.hold_offset = s.pos(self.obj) - s.eef
@@ -525,8 +578,11 @@ class Drawer(Articulated):
         return c, c + u * (np.abs(hi - lo) @ np.abs(u)) / 2
 
     def _rot(self) -> NDArray[np.float64]:
-        closing = np.array([0.0, 0.0, 1.0]) if self.opening else np.cross([0.0, 0.0, 1.0], self.u)
-        return pitched(-self.u, closing)
+        if self.opening:  # fingers horizontal into the cabinet, closing vertically around the bar
+            return pitched(-self.u, np.array([0.0, 0.0, 1.0]))
+        # push: fingers tilted 45 deg down into the cabinet; the hand stays up and back, clear of the
+        # drawers above, and the wrist stays in reach
+        return pitched(-self.u - 0.6 * np.array([0.0, 0.0, 1.0]), np.cross([0.0, 0.0, 1.0], self.u))
 
     def act(self) -> NDArray[np.float64] | None:
         s, x, u = self.s, self.x, self.u
@@ -539,8 +595,11 @@ class Drawer(Articulated):
         if self.phase in ("pre", "align") and done:
             return None if x.yaw_error(0.0) < np.deg2rad(8) else x.move(s.eef, yaw=0.0, grip=OPEN, k=1.0)
         if self.phase == "pre":
-            target = c + u * 0.16 + np.array([0.0, 0.0, 0.05])
-            if s.eef @ u < (c @ u) + 0.08:  # in front of / under the handle: back off along u first
+            standoff = 0.16 if self.opening else 0.07  # a push needs little room (and a wine rack may be near)
+            target = c + u * standoff + np.array([0.0, 0.0, 0.05])
+            perp = np.cross([0.0, 0.0, 1.0], u)
+            beside = abs((s.eef - c) @ perp) > 0.15
+            if not beside and s.eef @ u < (c @ u) + 0.02:  # over / behind the handle: back off along u first
                 target = s.eef + u * 0.1
                 target[2] = max(target[2], c[2] + 0.05)
             a = x.move(target, grip=grip, rot=rot)
@@ -548,7 +607,7 @@ class Drawer(Articulated):
                 self.phase = "align"
             return a
         if self.phase == "align":
-            target = c + u * 0.1
+            target = c + u * (0.1 if self.opening else 0.05)
             a = x.move(target, grip=grip, rot=rot)
             if np.linalg.norm(s.eef - target) < 0.01 and x.rot_error(rot) < np.deg2rad(6):
                 self.phase = "insert" if self.opening else "push"
@@ -562,14 +621,14 @@ class Drawer(Articulated):
         if self.phase == "close":
             a = x.move(c, grip=CLOSE, rot=rot, k=self.cfg.k_descend)
             if s.finger_speed < self.cfg.finger_settled and x.grip_cmd_held(CLOSE) and s.width < MAX_WIDTH - 0.01:
-                self.phase = "pull" if s.width > 0.004 else "back"
-                if s.width <= 0.004:
+                self.phase = "pull" if s.width > EMPTY_WIDTH else "back"
+                if s.width <= EMPTY_WIDTH:
                     self.retries += 1
             return a
         if self.phase == "pull":
             target = c + u * 0.05
             a = x.move(target, grip=CLOSE, rot=rot)
-            if np.linalg.norm(s.eef - c) > 0.03 or s.width < 0.004:  # slipped off the handle
+            if np.linalg.norm(s.eef - c) > 0.03 or s.width < EMPTY_WIDTH:  # slipped off the handle
                 self.retries += 1
                 self.phase = "release"
             elif done and self.q < -0.15 or (done and x.stalled):
