@@ -146,17 +146,18 @@ class Scene:
         return float(self.data.qpos[self.model.jnt_qposadr[self.model.joint(joint).id]])
 
     def surface_z(self, xy: NDArray[np.float64], exclude: set[int], z0: float = 1.6) -> float:
-        """Height of the first collision surface below ``(x, y, z0)``, skipping bodies in ``exclude``."""
+        """Height of the first surface below ``(x, y, z0)``, skipping bodies in ``exclude``.
+
+        Any geom of a kept body counts (visual meshes coincide with the collision ones; a ray started
+        inside a box, after skipping its visual twin, would miss the box)."""
         start = np.array([xy[0], xy[1], z0])
         gid = np.zeros(1, dtype=np.int32)
-        for _ in range(50):
-            dist = mujoco.mj_ray(self.model, self.data, start, DOWN, COLLISION_GROUP, 1, -1, gid)
+        for _ in range(60):
+            dist = mujoco.mj_ray(self.model, self.data, start, DOWN, None, 1, -1, gid)
             if dist < 0:
                 return 0.0
             hit = start[2] - dist
-            g = int(gid[0])
-            collides = self.model.geom_contype[g] != 0 or self.model.geom_conaffinity[g] != 0
-            if collides and int(self.model.geom_bodyid[g]) not in exclude:
+            if int(self.model.geom_bodyid[int(gid[0])]) not in exclude:
                 return float(hit)
             start = np.array([xy[0], xy[1], hit - 1e-4])
         return float(start[2])
@@ -281,7 +282,7 @@ class PickPlace(Skill):
                     xy = (edge - sgn * 0.012) * close_dir[:2] + mida * along[:2]
                     cands.append((np.array([xy[0], xy[1], z]), 0.02, 0.02))
             for p, w, extra in cands:
-                cost = abs(yaw) * 0.02 + extra + self._collision_cost(p, yaw, others)
+                cost = abs(yaw) * 0.02 + 0.3 * w + extra + self._collision_cost(p, yaw, others)
                 # prefer rim points close to the robot base (reachable, less twisting)
                 cost += 0.01 * np.linalg.norm(p[:2] - np.array([-0.66, 0.0]))
                 if best is None or cost < best[0]:
@@ -290,7 +291,8 @@ class PickPlace(Skill):
         self.grasp_obj_pos = center
         return best[1]
 
-    def _collision_cost(self, p: NDArray[np.float64], yaw: float, others: NDArray[np.float64]) -> float:
+    @staticmethod
+    def _collision_cost(p: NDArray[np.float64], yaw: float, others: NDArray[np.float64]) -> float:
         """Overlap of other bodies' collision boxes ``others`` (G, 8, 3) with the hand and the open
         fingers at grasp pose ``p``. Boxes in the eef frame, from LIBERO's Panda collision geoms: hand
         x -0.03..0.04, y +-0.105, z 0.024..0.126; pads +-0.009 in x, travelling along y."""
@@ -837,8 +839,80 @@ def _make_close(expert: ScriptedExpert, goal: list[str]) -> Skill:
     return Drawer(expert, goal, joint) if kind == mujoco.mjtJoint.mjJNT_SLIDE else Door(expert, goal)
 
 
+class Push(Skill):
+    """``On obj <table region>`` for a flat, wide object (a plate) that no top-down grasp holds: lower
+    the closed fingers into it and drag it by its inner rim, servoing its centre onto the region.
+    Entering from above needs no free space beside the plate (it often stands by the cabinet)."""
+
+    name = "push"
+
+    def __init__(self, expert: ScriptedExpert, goal: list[str]) -> None:
+        super().__init__(expert, goal)
+        self.obj, self.target = goal[1], goal[2]
+        self.phase = "enter"
+
+    def act(self) -> NDArray[np.float64] | None:
+        s, x, cfg = self.s, self.x, self.cfg
+        done = s.predicate(self.goal)
+        lo, hi = s.bounds(self.obj)
+        c = (lo + hi) / 2
+        err = s.site(self.target)[:2] - c[:2]
+        exclude = s.robot_bodies
+        if self.retries > cfg.max_retries:
+            return None
+        if self.phase == "enter":
+            if done:
+                return None
+            floor = s.surface_z(c[:2], exclude, z0=hi[2] + 0.05)
+            p = np.array([c[0], c[1], floor - 0.004])  # press lightly on the floor: rim and friction drag it
+            if not hasattr(self, "yaw"):  # the hand's long side where it hits nothing (a cabinet is often near)
+                others = np.array([s.geom_corners(g) for n in s.bodies if n != self.obj for g in s.geoms[n]])
+                self.yaw = min((0.0, np.pi / 2, np.pi / 4, -np.pi / 4), key=lambda y: PickPlace._collision_cost(p, y, others))
+            if np.linalg.norm(s.eef[:2] - p[:2]) > 0.015:
+                return x.move(np.array([p[0], p[1], max(s.eef[2], hi[2] + 0.08)]), yaw=self.yaw, grip=CLOSE)
+            a = x.move(p, yaw=self.yaw, grip=CLOSE, k=cfg.k_descend)
+            if abs(s.eef[2] - p[2]) < 0.003 or (x.stalled and s.eef[2] < p[2] + 0.02):
+                self.z = p[2]
+                self.phase = "drag"
+            return a
+        if self.phase == "drag":
+            step = err * min(1.0, 0.05 / max(float(np.linalg.norm(err)), 1e-6))
+            target = np.array([*(s.eef[:2] + step), self.z])
+            a = x.move(target, yaw=self.yaw, grip=CLOSE, k=cfg.k_descend)
+            if np.linalg.norm(err) < 0.01 or (done and np.linalg.norm(err) < 0.025):
+                self.up = s.eef + np.array([0.0, 0.0, 0.1])
+                self.phase = "retreat"
+            elif np.linalg.norm(s.eef[:2] - c[:2]) > 0.5 * float(np.max(hi[:2] - lo[:2])) + 0.02:
+                self.retries += 1  # slipped out of the plate
+                self.up = s.eef + np.array([0.0, 0.0, 0.08])
+                self.phase = "retreat"
+            return a
+        if self.phase == "retreat":
+            a = x.move(self.up, yaw=self.yaw, grip=CLOSE)
+            if np.linalg.norm(s.eef - self.up) < 0.02:
+                if done:
+                    return None
+                self.phase = "enter"
+            return a
+        raise AssertionError(self.phase)
+
+
+def _make_on(expert: ScriptedExpert, goal: list[str]) -> Skill:
+    """Pick and place, or push a flat wide object (a plate) to a region of the table."""
+    s = expert.scene
+    obj, target = goal[1], goal[2]
+    if target not in s.bodies and obj in s.bodies:
+        pts = s.corners(obj)
+        flat = np.ptp(pts[:, 2]) < 0.035
+        widths = [np.ptp(pts[:, :2] @ _yaw_quat_rot(y)[:2, 1]) for y in np.deg2rad(np.arange(0, 180, 7.5))]
+        on_table = s.model.site_bodyid[s.model.site(target).id] == 0 or "table" in target
+        if flat and min(widths) >= MAX_WIDTH - 0.012 and on_table:
+            return Push(expert, goal)
+    return PickPlace(expert, goal)
+
+
 SKILLS: dict[str, Any] = {
-    "on": PickPlace,
+    "on": _make_on,
     "in": PickPlace,
     "open": lambda x, g: Drawer(x, g),
     "close": _make_close,
