@@ -204,6 +204,7 @@ class PickPlace(Skill):
         self.grasp: Grasp | None = None
         self.grasp_obj_pos: NDArray[np.float64] | None = None
         self.hold_offset: NDArray[np.float64] | None = None
+        self.place_offset: NDArray[np.float64] | None = None
         self.phase = "approach"
 
     # ---------------------------------------------------------------- planning
@@ -218,8 +219,34 @@ class PickPlace(Skill):
             joint = self.target.replace("_region", "_level")
             if mujoco.mj_name2id(s.model, mujoco.mjtObj.mjOBJ_JOINT, joint) >= 0:
                 xy = self._drawer_opening(joint, xy)
+            else:
+                if self.place_offset is None:  # chosen once per carry: a free spot of the region
+                    self.place_offset = self._free_spot(xy) - xy
+                xy = xy + self.place_offset
         exclude = set(int(b) for b in s.bodies[self.obj]) | s.robot_bodies
         return xy, s.surface_z(xy, exclude)
+
+    def _free_spot(self, center: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The point of the target region farthest from the other objects already there (two moka pots
+        on one burner, two boxes in one basket), preferring the centre."""
+        s = self.s
+        size = s.model.site_size[s.model.site(self.target).id][:2]
+        lo, hi = s.bounds(self.obj)
+        radius = 0.5 * float(np.max(hi[:2] - lo[:2]))
+        boxes = [s.bounds(n) for n in s.e.objects_dict if n != self.obj and n in s.bodies]
+        best, best_score = center, -np.inf
+        span = np.maximum(size - 0.01, 0.0)
+        for dx in np.linspace(-span[0], span[0], 7):
+            for dy in np.linspace(-span[1], span[1], 7):
+                p = center + np.array([dx, dy])
+                gap = min(
+                    (float(np.linalg.norm(np.maximum(0.0, np.maximum(b[0][:2] - p, p - b[1][:2])))) for b in boxes),
+                    default=1.0,
+                )
+                score = min(gap - radius, 0.02) - 0.1 * float(np.hypot(dx, dy))
+                if score > best_score:
+                    best, best_score = p, score
+        return best
 
     def _drawer_opening(self, joint: str, site_xy: NDArray[np.float64]) -> NDArray[np.float64]:
         """Centre of the part of an open drawer that sticks out of the cabinet (the region site is the
@@ -329,12 +356,20 @@ class PickPlace(Skill):
         return cost
 
     def _holding(self) -> bool:
-        if self.hold_offset is None or self.s.width < EMPTY_WIDTH:
+        """Fingers not empty, and the object either kept its grasp offset or hangs in the air (an object
+        held by a handle swings about it)."""
+        s = self.s
+        if self.hold_offset is None or s.width < EMPTY_WIDTH:
             return False
-        return bool(np.linalg.norm(self.s.pos(self.obj) - self.s.eef - self.hold_offset) < self.cfg.hold_tol)
+        if np.linalg.norm(s.pos(self.obj) - s.eef - self.hold_offset) < self.cfg.hold_tol:
+            return True
+        lo, hi = s.bounds(self.obj)
+        exclude = set(int(b) for b in s.bodies[self.obj]) | s.robot_bodies
+        return bool(lo[2] > s.surface_z((lo[:2] + hi[:2]) / 2, exclude) + 0.01)
 
     def _restart(self) -> None:
         self.retries += 1
+        self.place_offset = None
         self.grasp = None
         self.hold_offset = None
         self.phase = "approach"
@@ -949,6 +984,7 @@ class ScriptedExpert:
         self.skill = None
         self.last_eef = self.scene.eef
         self.speed = 1.0
+        self.stall_steps = 0
         self.grip_cmd = OPEN
         self.grip_cmd_steps = 0
         self.base_rot = self.scene.eef_rot
@@ -962,6 +998,7 @@ class ScriptedExpert:
         assert s is not None
         eef = s.eef
         self.speed = float(np.linalg.norm(eef - self.last_eef))
+        self.stall_steps = self.stall_steps + 1 if self.speed < self.cfg.stall_speed else 0
         self.last_eef = eef
         a = None
         for _ in range(len(self.goals) + 1):
@@ -994,7 +1031,8 @@ class ScriptedExpert:
     # ---------------------------------------------------------------- primitives
     @property
     def stalled(self) -> bool:
-        return self.speed < self.cfg.stall_speed
+        """The eef has not moved for 3 steps (a contact holds it; a single slow step is a turnaround)."""
+        return self.stall_steps >= 3
 
     def grip_cmd_held(self, cmd: float) -> bool:
         """The last action(s) already commanded ``cmd`` (the fingers have begun to move)."""
