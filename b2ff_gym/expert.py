@@ -485,7 +485,10 @@ class PickPlace(Skill):
         radius = 0.5 * float(np.max(hi[:2] - lo[:2])) + 0.02
         start = s.pos(self.obj)[:2]
         tallest = max(surf, travel_height(s, start, xy, radius, skip={self.obj}))
-        return float(tallest + self.cfg.clearance + bottom_below_eef)
+        # the hand (its box starts 2.4 cm above the eef, +-10.5 cm long) must clear fixtures too
+        offset = s.eef[:2] - s.pos(self.obj)[:2]
+        hand_top = travel_height(s, s.eef[:2], xy + offset, 0.11, skip={self.obj})
+        return float(max(tallest + self.cfg.clearance + bottom_below_eef, hand_top + 0.01 - 0.024))
 
 
 ROBOT_BASE_XY = np.array([-0.66, 0.0])  # LIBERO's Panda base in every scene
