@@ -66,9 +66,7 @@ def demo_key(task_id: int, init_state_id: int, attempt: int) -> str:
     return f"demo_{task_id:02d}_{init_state_id:02d}_{attempt}"
 
 
-def collect_episode(
-    env: Any, task_id: int, init_state_id: int, *, noise_std: float, seed: int
-) -> dict[str, Any]:
+def collect_episode(env: Any, task_id: int, init_state_id: int, *, noise_std: float, seed: int) -> dict[str, Any]:
     """Run the expert once; returns arrays (see module doc) and ``success``.
 
     With ``noise_std > 0`` the executed arm action is the expert's plus N(0, std^2) (gripper untouched)
@@ -159,7 +157,7 @@ def _collect_job(job: dict[str, Any]) -> list[dict[str, Any]]:
         }
         if ep["success"]:
 
-            def fill(f: Any, ep: dict[str, Any] = ep, summary: dict[str, Any] = summary) -> None:
+            def fill(f: Any, ep: dict[str, Any] = ep, summary: dict[str, Any] = summary, key: str = key) -> None:
                 g = f.create_group(key)
                 for k, v in ep["arrays"].items():
                     g.create_dataset(k, data=v)
@@ -256,7 +254,9 @@ def build_suite_file(cfg: CollectConfig, suite: str, tasks: list[int]) -> Path:
     keep: list[dict[str, Any]] = []
     stats = {}
     for t in tasks:
-        mine = sorted((s for (tt, _, _), s in done.items() if tt == t), key=lambda s: (s["attempt"], s["init_state_id"]))
+        mine = sorted(
+            (s for (tt, _, _), s in done.items() if tt == t), key=lambda s: (s["attempt"], s["init_state_id"])
+        )
         succ = [s for s in mine if s["success"]][: cfg.n_demos]
         keep += succ
         stats[str(t)] = {
@@ -297,7 +297,9 @@ def load_demos(path: str | Path) -> dict[str, dict[str, Any]]:
     with h5py.File(path, "r") as f:
         for key, g in f["data"].items():
             item: dict[str, Any] = {"attrs": dict(g.attrs)}
-            g.visititems(lambda name, obj, item=item: item.__setitem__(name, obj[()]) if hasattr(obj, "shape") else None)
+            g.visititems(
+                lambda name, obj, item=item: item.__setitem__(name, obj[()]) if hasattr(obj, "shape") else None
+            )
             res[key] = item
     return res
 
@@ -319,7 +321,7 @@ def render_demos(cfg: RenderConfig) -> list[Path]:
         with h5py.File(src_path, "r") as src:
             keys = sorted(src["data"].keys())[: cfg.max_demos]
 
-            def fill(f: Any, keys: list[str] = keys, src: Any = src) -> None:
+            def fill(f: Any, keys: list[str] = keys, src: Any = src, suite: str = suite) -> None:
                 nonlocal env
                 data = f.create_group("data")
                 data.attrs["cameras"] = json.dumps(list(cfg.cameras))

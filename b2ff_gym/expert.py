@@ -264,7 +264,7 @@ class PickPlace(Skill):
         return site_xy + (along - site_xy @ u) * u
 
     def _plan_grasp(self) -> Grasp:
-        s, cfg = self.s, self.cfg
+        s = self.s
         pts = s.corners(self.obj)
         lo, hi = pts.min(0), pts.max(0)
         height = hi[2] - lo[2]
@@ -300,7 +300,9 @@ class PickPlace(Skill):
                     p = np.array([xy[0], xy[1], z])
                     own = per_geom_arr[np.arange(len(per_geom)) != gi]
                     cands.append((p, float(wc), 0.01 + self._finger_self_cost(p, yaw, wc, own)))
-            if hollow and w_close >= MAX_WIDTH - 0.012:  # wide (bowl, plate, mug): grasp the rim wall across the closing direction
+            if (
+                hollow and w_close >= MAX_WIDTH - 0.012
+            ):  # wide (bowl, plate, mug): grasp the rim wall across the closing direction
                 z = hi[2] - min(0.02, max(0.006, height * 0.4))
                 for sgn in (-1.0, 1.0):
                     proj = pts[:, :2] @ close_dir[:2]
@@ -518,7 +520,9 @@ def travel_height(scene: Scene, a: NDArray[np.float64], b: NDArray[np.float64], 
     return top
 
 
-def _segment_box_dist(a: NDArray[np.float64], b: NDArray[np.float64], lo: NDArray[np.float64], hi: NDArray[np.float64]) -> float:
+def _segment_box_dist(
+    a: NDArray[np.float64], b: NDArray[np.float64], lo: NDArray[np.float64], hi: NDArray[np.float64]
+) -> float:
     """Smallest distance between segment ``a``-``b`` and the 2-D box ``[lo, hi]`` (sampled)."""
     pts = a + np.linspace(0.0, 1.0, 21)[:, None] * (b - a)
     d = np.maximum(0.0, np.maximum(lo - pts, pts - hi))
@@ -905,7 +909,9 @@ class Push(Skill):
             p = np.array([c[0], c[1], floor - 0.004])  # press lightly on the floor: rim and friction drag it
             if not hasattr(self, "yaw"):  # the hand's long side where it hits nothing (a cabinet is often near)
                 others = np.array([s.geom_corners(g) for n in s.bodies if n != self.obj for g in s.geoms[n]])
-                self.yaw = min((0.0, np.pi / 2, np.pi / 4, -np.pi / 4), key=lambda y: PickPlace._collision_cost(p, y, others))
+                self.yaw = min(
+                    (0.0, np.pi / 2, np.pi / 4, -np.pi / 4), key=lambda y: PickPlace._collision_cost(p, y, others)
+                )
             if np.linalg.norm(s.eef[:2] - p[:2]) > 0.015:
                 return x.move(np.array([p[0], p[1], max(s.eef[2], hi[2] + 0.08)]), yaw=self.yaw, grip=CLOSE)
             a = x.move(p, yaw=self.yaw, grip=CLOSE, k=cfg.k_descend)

@@ -62,9 +62,7 @@ def candidate(base: dict[str, Any], k: int, r: int, seed: int = INSTANCE_SEED) -
     from b2ff_gym.suites import num_tasks
 
     tasks = [
-        t
-        for t in range(num_tasks(spec.name))
-        if ftype not in OBJECT_TYPES or _goal_objects(task_meta(spec.name, t))
+        t for t in range(num_tasks(spec.name)) if ftype not in OBJECT_TYPES or _goal_objects(task_meta(spec.name, t))
     ]
     task_id = tasks[(tasks.index(base["task_id"]) + r) % len(tasks)] if base["task_id"] in tasks else tasks[0]
     n_init = task_meta(spec.name, task_id)["n_init_states"]
@@ -93,7 +91,9 @@ def expert_recovers(env: Any, inst: dict[str, Any]) -> dict[str, Any]:
     """Run the expert through one instance on an ``-Inject-`` env (single-step actions)."""
     from b2ff_gym.expert import ScriptedExpert
 
-    obs, info = env.reset(seed=0, options={"instance": {k: inst[k] for k in ("suite", "task_id", "init_state_id", "failure")}})
+    obs, info = env.reset(
+        seed=0, options={"instance": {k: inst[k] for k in ("suite", "task_id", "init_state_id", "failure")}}
+    )
     expert = ScriptedExpert(env)
     steps, term, trunc = 0, False, False
     while not (term or trunc):
@@ -142,6 +142,7 @@ def label_instances(cfg: LabelConfig) -> dict[str, Any]:
             base = generate_instances(suite, split, cfg.seed)
             chosen: list[dict[str, Any] | None] = [None] * len(base)
             tried: dict[str, list[bool]] = {}
+            reasons: dict[str, dict[str, int]] = {}
             for r in range(MAX_ROUNDS):
                 cands = [(k, candidate(b, k, r, cfg.seed)) for k, b in enumerate(base) if chosen[k] is None]
                 if not cands:
@@ -166,12 +167,26 @@ def label_instances(cfg: LabelConfig) -> dict[str, Any]:
                     res = cache[_key(c)]
                     slot = f"{c['failure']['type']}/bin{c['failure']['bin']}"
                     tried.setdefault(slot, []).append(bool(res["recoverable"]))
+                    why = (
+                        "recovered"
+                        if res["recoverable"]
+                        else ("not_injected" if not res["injected"] else "expert_failed")
+                    )
+                    reasons.setdefault(slot, {}).setdefault(why, 0)
+                    reasons[slot][why] += 1
                     if res["recoverable"]:
                         chosen[k] = {**c, "recoverable": True, "expert_steps": res["steps"]}
             unfilled = [base[k]["id"] for k in range(len(base)) if chosen[k] is None]
+            kept_tasks = {c["task_id"] for c in chosen if c is not None} | {
+                base[k]["task_id"] for k in range(len(base)) if chosen[k] is None
+            }
+            from b2ff_gym.suites import num_tasks
+
             stats[f"{suite}/{split}"] = {
+                "tasks_missing": sorted(set(range(num_tasks(suite))) - kept_tasks),
                 "acceptance": {slot: round(sum(v) / len(v), 3) for slot, v in sorted(tried.items())},
                 "candidates": {slot: len(v) for slot, v in sorted(tried.items())},
+                "outcomes": {slot: reasons[slot] for slot in sorted(reasons)},
                 "replaced": sum(1 for c in chosen if c is not None and c.get("replaces")),
                 "unfilled": unfilled,
             }

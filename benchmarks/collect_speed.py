@@ -69,8 +69,10 @@ def main(args: Args) -> None:
     raw.close()
     res["raw_steps_per_s"] = steps / wall
     res["collect_vs_raw"] = res["collect_steps_per_s"] / res["raw_steps_per_s"]
-    print(f"per worker: collect {res['collect_steps_per_s']:.1f} steps/s, raw {res['raw_steps_per_s']:.1f} "
-          f"steps/s -> {res['collect_vs_raw']:.2f}x (target >= 0.85x)")
+    print(
+        f"per worker: collect {res['collect_steps_per_s']:.1f} steps/s, raw {res['raw_steps_per_s']:.1f} "
+        f"steps/s -> {res['collect_vs_raw']:.2f}x (target >= 0.85x)"
+    )
 
     times = {}
     for w in (1, 2):
@@ -82,8 +84,10 @@ def main(args: Args) -> None:
         times[w] = time.perf_counter() - t0
     res["wall_s_1_worker"], res["wall_s_2_workers"] = times[1], times[2]
     res["scaling_1_to_2"] = times[1] / times[2]
-    print(f"{args.scaling_demos} demos: 1 worker {times[1]:.1f} s, 2 workers {times[2]:.1f} s -> "
-          f"{res['scaling_1_to_2']:.2f}x (target >= 1.8x)")
+    print(
+        f"{args.scaling_demos} demos: 1 worker {times[1]:.1f} s, 2 workers {times[2]:.1f} s -> "
+        f"{res['scaling_1_to_2']:.2f}x (target >= 1.8x)"
+    )
 
     sweep = Path("runs/bench/expert_success.jsonl")
     if sweep.exists():
@@ -92,15 +96,16 @@ def main(args: Args) -> None:
         for r in rows:
             per_task.setdefault((r["suite"], r["task_id"]), []).append(r)
         # 50 demos per task: successes needed / success rate attempts, each at the task's mean time
-        est = 0.0
+        worker_s = 0.0  # one worker's seconds: 50 successes need 50 / success-rate attempts (capped)
         for rs in per_task.values():
-            sr = max(np.mean([r["success"] for r in rs]), 0.02)
-            est += min(50 / sr, 150) * np.mean([r["seconds"] for r in rs])
-        res["estimate_50x40_wall_s_2_workers"] = est / (2 if res["scaling_1_to_2"] > 1 else 1) * (
-            2 / res["scaling_1_to_2"] if res["scaling_1_to_2"] > 0 else 1
-        )
+            sr = max(float(np.mean([r["success"] for r in rs])), 0.02)
+            worker_s += min(50 / sr, 150) * float(np.mean([r["seconds"] for r in rs]))
+        res["estimate_50x40_wall_s_2_workers"] = worker_s / res["scaling_1_to_2"]
         res["estimate_from"] = f"{len(rows)} episodes of {sweep} ({len(per_task)} tasks)"
-        print(f"estimate 50 demos x {len(per_task)} tasks on 2 workers: {res['estimate_50x40_wall_s_2_workers'] / 60:.0f} min")
+        print(
+            f"estimate 50 demos x {len(per_task)} tasks on 2 workers: "
+            f"{res['estimate_50x40_wall_s_2_workers'] / 60:.0f} min"
+        )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=1) + "\n")
 

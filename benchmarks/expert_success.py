@@ -31,8 +31,8 @@ class Args:
 
 
 def _run_task(job: tuple[str, int, list[int]]) -> list[dict]:
-    from b2ff_gym.expert import run_expert_episode
     from b2ff_gym.env import B2FFLiberoEnv
+    from b2ff_gym.expert import run_expert_episode
 
     suite, task, inits = job
     env = B2FFLiberoEnv(suite, obs_mode="state", task_id=task)
@@ -86,7 +86,10 @@ def main(args: Args) -> None:
             os.fsync(f.fileno())
             bar.update(len(rows))
         bar.close()
-    lines = ["| suite | task | instruction | success | episodes | mean steps | s / episode |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| suite | task | instruction | success | episodes | mean steps | s / episode |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for s in args.suites:
         name = get_suite(s).name
         for t in args.tasks or range(num_tasks(name)):
@@ -99,7 +102,8 @@ def main(args: Args) -> None:
             sec = sum(r["seconds"] for r in rs) / len(rs)
             flag = "" if sr >= 0.9 else (" (below 90%)" if sr >= 0.7 else " (DEFECT: below 70%)")
             lines.append(
-                f"| {s} | {t} | {task_meta(name, t)['instruction']} | {sr:.0%}{flag} | {len(rs)} | {steps:.0f} | {sec:.2f} |"
+                f"| {s} | {t} | {task_meta(name, t)['instruction']} | {sr:.0%}{flag} | {len(rs)} "
+                f"| {steps:.0f} | {sec:.2f} |"
             )
     table = "\n".join(lines)
     print(table)

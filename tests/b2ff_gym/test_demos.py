@@ -35,14 +35,17 @@ def test_hdf5_layout_and_round_trip(collected, cached_env):
     assert sorted(demos) == ["demo_00_00_0", "demo_00_01_0"]
     with h5py.File(path, "r") as f:
         assert f["data"].attrs["n_demos"] == 2 and f["data"].attrs["total"] > 0
-    for key, d in demos.items():
+    for d in demos.values():
         t = d["attrs"]["num_samples"]
         assert d["actions"].shape == (t, 7) and d["actions"].dtype == np.float32
         assert d["executed_actions"].shape == (t, 7)
         assert d["obs/state"].shape == (t, 16)
         assert d["states"].ndim == 2 and len(d["states"]) == t
         assert d["dones"][-1] and not d["dones"][:-1].any()
-        assert d["attrs"]["instruction"] == "pick up the black bowl between the plate and the ramekin and place it on the plate"
+        assert (
+            d["attrs"]["instruction"]
+            == "pick up the black bowl between the plate and the ramekin and place it on the plate"
+        )
     clean, noisy = demos["demo_00_00_0"], demos["demo_00_01_0"]
     assert clean["attrs"]["noise_std"] == 0.0 and noisy["attrs"]["noise_std"] == 0.1
     np.testing.assert_array_equal(clean["actions"], clean["executed_actions"])
@@ -76,8 +79,25 @@ def test_killed_collection_resumes_to_the_same_demos(collected, tmp_path):
     """SIGKILL the CLI once the first demo is on disk; every file left is readable; a rerun ends
     with exactly the demos of an uninterrupted run."""
     out = tmp_path / "resumed"
-    cmd = [sys.executable, "-m", "b2ff_gym.cli", "collect-demos", "--suites", TASK[0], "--tasks", str(TASK[1]),
-           "--n-demos", "2", "--workers", "1", "--noise-levels", "0", "0.1", "--out", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "b2ff_gym.cli",
+        "collect-demos",
+        "--suites",
+        TASK[0],
+        "--tasks",
+        str(TASK[1]),
+        "--n-demos",
+        "2",
+        "--workers",
+        "1",
+        "--noise-levels",
+        "0",
+        "0.1",
+        "--out",
+        str(out),
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     shards = out / "shards" / TASK[0]
     t0 = time.time()

@@ -19,7 +19,9 @@ SAMPLE = [
     ("Goal", 0, (0,)),  # open the middle drawer (side grasp + pull)
     ("Goal", 7, (0,)),  # turn on the stove (grasp the knob, turn the wrist)
     ("Goal", 2, (0,)),  # wine bottle on top of the cabinet (carry over tall fixtures)
+    ("Goal", 5, (0,)),  # drag the plate (flat and wide: no grasp) in front of the stove
     ("Long", 7, (0,)),  # two objects into the basket: a sequence of sub-goals
+    ("Long", 8, (0,)),  # two moka pots on one burner (handle grasps, free spot in the region)
 ]
 
 
@@ -66,7 +68,9 @@ def test_expert_recovers_after_failure(cached_env, suite, task, failure):
 
 
 def test_goal_planning_orders_subgoals():
-    goals = plan_goals([["close", "white_cabinet_1_bottom_region"], ["in", "akita_black_bowl_1", "white_cabinet_1_bottom_region"]])
+    goals = plan_goals(
+        [["close", "white_cabinet_1_bottom_region"], ["in", "akita_black_bowl_1", "white_cabinet_1_bottom_region"]]
+    )
     assert [g[0] for g in goals] == ["in", "close"]  # fill the drawer before closing it
     goals = plan_goals([["turnon", "flat_stove_1"], ["on", "moka_pot_1", "flat_stove_1_cook_region"]])
     assert goals[0][0] == "on"

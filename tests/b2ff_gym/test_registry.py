@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from collections import Counter
@@ -11,7 +12,8 @@ import pytest
 
 import b2ff_gym
 from b2ff_gym.failures import FAILURE_BINS, FAILURE_TYPES
-from b2ff_gym.instances import SPLITS, generate_instances, load_instances
+from b2ff_gym.instances import INSTANCE_DIR, SPLITS, generate_instances, load_instances
+from b2ff_gym.recoverability import candidate
 from b2ff_gym.suites import SUITES, get_suite, num_tasks, task_meta
 
 
@@ -49,8 +51,20 @@ def test_b2ff_gym_never_imports_torch():
 
 @pytest.mark.parametrize("suite", list(SUITES))
 def test_instance_files_regenerate_identically(suite):
+    """Committed = the seeded base instances, each either kept or replaced by the deterministic
+    replacement stream of its slot (same type and bin) when the expert could not recover it."""
+    fields = ("suite", "split", "id", "task_id", "init_state_id", "failure")
     for split in SPLITS:
-        assert load_instances(suite, split) == generate_instances(suite, split)
+        committed, base = load_instances(suite, split), generate_instances(suite, split)
+        assert len(committed) == len(base)
+        labelled = any(i["recoverable"] is not None for i in committed)
+        for k, (c, b) in enumerate(zip(committed, base, strict=True)):
+            if not labelled:
+                assert c == b
+                continue
+            expect = candidate(b, k, c.get("replaces", 0))
+            assert {f: c[f] for f in fields} == {f: expect[f] for f in fields}
+            assert c["recoverable"] is True or (c["recoverable"] is False and "replaces" not in c)
 
 
 @pytest.mark.parametrize("suite", list(SUITES))
@@ -62,7 +76,13 @@ def test_instance_splits_balanced_and_disjoint(suite):
     for ftype in FAILURE_TYPES:
         bins = Counter(i["failure"]["bin"] for i in test if i["failure"]["type"] == ftype)
         assert max(bins.values()) - min(bins.values()) <= 1 and len(bins) == len(FAILURE_BINS[ftype])
-    assert len({i["task_id"] for i in test}) == num_tasks(suite)
+    acceptance = (
+        json.loads((INSTANCE_DIR / "acceptance.json").read_text())
+        if (INSTANCE_DIR / "acceptance.json").exists()
+        else {}
+    )
+    missing = acceptance.get(f"{suite}/test", {}).get("tasks_missing", [])
+    assert {i["task_id"] for i in test} | set(missing) == set(range(num_tasks(suite)))
     test_pairs = {(i["task_id"], i["init_state_id"]) for i in test}
     assert not test_pairs & {(i["task_id"], i["init_state_id"]) for i in train}
     lo, hi = SUITES[suite].failure_step_range
