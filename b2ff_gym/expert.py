@@ -598,6 +598,8 @@ class Drawer(Articulated):
     (closing horizontally, so the hand stays clear of the table and the drawers above)."""
 
     name = "drawer"
+    PUSH_AWAY = 0.3  # push pose: share of "away from the robot" in the finger direction
+    PUSH_TILT = 1.7  # push pose: share of "down"
 
     def __init__(self, expert: ScriptedExpert, goal: list[str], joint: str | None = None) -> None:
         super().__init__(expert, goal, joint or _fixture_joint(expert.scene, goal[1]))
@@ -626,7 +628,10 @@ class Drawer(Articulated):
             return pitched(-self.u, np.array([0.0, 0.0, 1.0]))
         # push: fingers tilted 45 deg down into the cabinet; the hand stays up and back, clear of the
         # drawers above, and the wrist stays in reach
-        return pitched(-self.u - 0.6 * np.array([0.0, 0.0, 1.0]), np.cross([0.0, 0.0, 1.0], self.u))
+        c, _ = self.handle()
+        away = -toward_base(c)  # fingers also point away from the robot: the forearm stays on its side
+        a = -self.u + self.PUSH_AWAY * away - self.PUSH_TILT * np.array([0.0, 0.0, 1.0])
+        return pitched(a, np.cross([0.0, 0.0, 1.0], a))
 
     def act(self) -> NDArray[np.float64] | None:
         s, x, u = self.s, self.x, self.u
