@@ -866,7 +866,7 @@ class Door(Articulated):
             target = contact + t * 0.03
             a = x.move(target, yaw=yaw, grip=CLOSE)
             if done:
-                self.back = s.eef - t * 0.08 + np.array([0.0, 0.0, 0.05])
+                self.back = s.eef - t * 0.1  # straight back out first: up would catch the cabinet's top
                 self.phase = "back"
             elif np.linalg.norm(s.eef[:2] - contact[:2]) > 0.08:  # lost the door
                 self.retries += 1
@@ -874,7 +874,7 @@ class Door(Articulated):
             return a
         if self.phase == "back":
             a = x.move(self.back, yaw=yaw, grip=CLOSE)
-            if np.linalg.norm(s.eef - self.back) < 0.02:
+            if np.linalg.norm(s.eef - self.back) < 0.02 or (x.stalled and done):
                 return None
             return a
         raise AssertionError(self.phase)
