@@ -36,7 +36,7 @@ class ExpertConfig:
 
     k_pos: float = 2.0  # P gain on (target - eef) / 0.05 m, clipped to [-1, 1] (OSC delta scale 5 cm)
     k_descend: float = 1.5  # gentler gain on descents and placements
-    k_lift: float = 1.0  # gentle lift: a fast one shakes thin boxes out of the fingers
+    k_lift: float = 2.0  # lift gain
     k_rot: float = 1.5  # P gain on the rotation-vector error / 0.5 rad
     xy_tol: float = 0.008  # m: pre-grasp / transport xy tolerance
     z_tol: float = 0.012  # m
@@ -163,7 +163,22 @@ class Scene:
         return float(start[2])
 
     def predicate(self, pred: list[str]) -> bool:
+        if pred[0] == "clear":  # expert-only sub-goal: ["clear", obj, joint]: obj is out of the drawer's way
+            return not in_drawer_path(self, pred[1], pred[2])
         return bool(self.e._eval_predicate(pred))
+
+    def drawer_sweep(self, joint: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """XY box a drawer covers once fully open (its current footprint stretched along the pull)."""
+        m = self.model
+        jid = m.joint(joint).id
+        u = -self.data.xaxis[jid][:2]
+        body = m.jnt_bodyid[jid]
+        pts = np.concatenate(
+            [self.geom_corners(g)[:, :2] for g in range(m.ngeom) if m.geom_bodyid[g] == body and m.geom_contype[g]]
+        )
+        left = max(0.0, 0.16 + self.joint_qpos(joint))  # travel still to come (range -0.16 .. 0)
+        pts = np.concatenate([pts, pts + u * left])
+        return pts.min(0), pts.max(0)
 
 
 @dataclasses.dataclass
@@ -1099,13 +1114,82 @@ def plan_goals(goal_state: list[list[str]]) -> list[list[str]]:
     return sorted(goals, key=lambda g: order.get(g[0].lower(), 1))
 
 
+def in_drawer_path(scene: Scene, obj: str, joint: str) -> bool:
+    """``obj``'s footprint overlaps where the drawer will be when open (a top-down grasp of it is then
+    blocked by the drawer above it)."""
+    lo, hi = scene.drawer_sweep(joint)
+    olo, ohi = scene.bounds(obj)
+    return bool(np.all(olo[:2] < hi + 0.01) and np.all(ohi[:2] > lo - 0.01))
+
+
 def precondition(scene: Scene, goal: list[str]) -> list[str] | None:
-    """A sub-goal that must hold first: putting something in a drawer needs the drawer open."""
+    """A sub-goal that must hold first: putting something in a drawer needs the drawer open, and before
+    opening it the objects in its way moved aside."""
     if goal[0].lower() == "in" and goal[2].endswith("_region"):
         cand = goal[2].replace("_region", "_level")
         if mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_JOINT, cand) >= 0:
-            return ["open", goal[2]]
+            opened = ["open", goal[2]]
+            if not scene.predicate(opened):
+                # the object to put in, if the open drawer will hang over it (no top-down grasp then);
+                # any other object only if it is tall enough to block the drawer itself
+                body = scene.model.jnt_bodyid[scene.model.joint(cand).id]
+                bottom = min(
+                    scene.geom_corners(g)[:, 2].min()
+                    for g in range(scene.model.ngeom)
+                    if scene.model.geom_bodyid[g] == body and scene.model.geom_contype[g]
+                )
+                for n in [goal[1]] + [o for o in scene.e.objects_dict if o != goal[1]]:
+                    blocks = n == goal[1] or scene.bounds(n)[1][2] > bottom - 0.005
+                    if n in scene.bodies and blocks and in_drawer_path(scene, n, cand):
+                        return ["clear", n, cand]
+            return opened
     return None
+
+
+class Relocate(PickPlace):
+    """Expert-only sub-goal ``["clear", obj, joint]``: move ``obj`` to a free table spot out of a drawer's way."""
+
+    name = "relocate"
+
+    def __init__(self, expert: ScriptedExpert, goal: list[str]) -> None:
+        super().__init__(expert, goal)
+        self.spot: NDArray[np.float64] | None = None
+
+    def _target_point(self) -> tuple[NDArray[np.float64], float]:
+        s = self.s
+        if self.spot is None:
+            self.spot = self._choose_spot()
+        exclude = set(int(b) for b in s.bodies[self.obj]) | s.robot_bodies
+        return self.spot, s.surface_z(self.spot, exclude)
+
+    def _choose_spot(self) -> NDArray[np.float64]:
+        """The nearest table point (within easy top-down reach) where the object's footprint keeps the
+        most room (up to 4 cm) from the drawer's sweep and every other body."""
+        s = self.s
+        lo, hi = s.bounds(self.obj)
+        c, r = (lo[:2] + hi[:2]) / 2, 0.5 * float(np.max(hi[:2] - lo[:2]))
+        sweep = s.drawer_sweep(self.goal[2])
+        boxes = [sweep] + [tuple(b[:2] for b in s.bounds(n)) for n in s.bodies if n != self.obj]
+        excl = s.robot_bodies | set(int(b) for b in s.bodies[self.obj])
+        table = float(lo[2])
+        best, best_score = None, -np.inf
+        for radius in np.arange(0.06, 0.4, 0.02):
+            for ang in np.deg2rad(np.arange(0, 360, 15)):
+                p = c + radius * np.array([np.cos(ang), np.sin(ang)])
+                if not (-0.35 < p[0] < 0.15 and -0.3 < p[1] < 0.3):
+                    continue
+                gap = min(float(np.linalg.norm(np.maximum(0.0, np.maximum(b[0] - p, p - b[1])))) for b in boxes) - r
+                if gap < 0.01 or abs(s.surface_z(p, excl) - table) > 0.01:
+                    continue
+                score = min(gap, 0.04) - 0.05 * radius
+                if score > best_score:
+                    best, best_score = p, score
+        if best is None:
+            raise ValueError(f"no free table spot to move {self.obj} out of the way of {self.goal[2]}")
+        return best
+
+
+SKILLS["clear"] = Relocate
 
 
 def make_skill(expert: ScriptedExpert, goal: list[str]) -> Skill:

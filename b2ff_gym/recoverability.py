@@ -117,7 +117,10 @@ def _work(job: tuple[str, list[dict[str, Any]]]) -> list[dict[str, Any]]:
     out = []
     for inst in insts:
         t0 = time.perf_counter()
-        res = expert_recovers(env, inst)
+        try:
+            res = expert_recovers(env, inst)
+        except ValueError as err:  # the expert has no skill / no free spot: not recovered, recorded
+            res = {"success": False, "injected": False, "steps": 0, "phase": f"error: {err}"}
         # recoverable: injected, then the expert finished the task (success before the injection
         # step means the failure never happened: not a usable instance either)
         res["recoverable"] = res["success"] and res["injected"]
