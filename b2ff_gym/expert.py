@@ -331,7 +331,14 @@ class PickPlace(Skill):
                 cost += 0.01 * np.linalg.norm(p[:2] - np.array([-0.66, 0.0]))
                 if best is None or cost < best[0]:
                     best = (cost, Grasp(pos=p, yaw=float(yaw), width=float(w)))
-        assert best is not None
+        if best is None:  # wide, solid, no graspable part (a box lying flat): pinch its nearest edge
+            yaw = 0.0
+            close_dir = np.array([0.0, 1.0])
+            proj = pts[:, :2] @ close_dir
+            edge = proj.min() if abs(proj.min() - s.eef[1]) < abs(proj.max() - s.eef[1]) else proj.max()
+            sgn = 1.0 if edge == proj.max() else -1.0
+            xy = np.array([center[0], edge - sgn * 0.012])
+            best = (0.0, Grasp(pos=np.array([xy[0], xy[1], hi[2] - min(0.02, height / 2)]), yaw=yaw, width=0.02))
         self.grasp_obj_pos = center
         return best[1]
 

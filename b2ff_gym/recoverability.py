@@ -119,7 +119,7 @@ def _work(job: tuple[str, list[dict[str, Any]]]) -> list[dict[str, Any]]:
         t0 = time.perf_counter()
         try:
             res = expert_recovers(env, inst)
-        except ValueError as err:  # the expert has no skill / no free spot: not recovered, recorded
+        except (ValueError, AssertionError) as err:  # the expert gave up (no skill, no free spot): recorded
             res = {"success": False, "injected": False, "steps": 0, "phase": f"error: {err}"}
         # recoverable: injected, then the expert finished the task (success before the injection
         # step means the failure never happened: not a usable instance either)
