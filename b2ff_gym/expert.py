@@ -639,7 +639,6 @@ class Drawer(Articulated):
         """(centre, front point) of the geom that protrudes furthest along ``u`` (the handle bar)."""
         u = self.u
         boxes = self.geom_boxes()
-        front = [max(lo @ u, hi @ u) if u @ np.ones(3) else 0 for lo, hi in boxes]
         front = [float(np.max([lo @ u, hi @ u])) for lo, hi in boxes]
         lo, hi = boxes[int(np.argmax(front))]
         c = (lo + hi) / 2
