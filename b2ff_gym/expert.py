@@ -211,6 +211,7 @@ class PickPlace(Skill):
     """``On`` / ``In`` goals: reach, top-down grasp, lift, carry (servoing the object's xy), place."""
 
     name = "pick_place"
+    drop_gap: float | None = None  # release height over the target surface (None: the config's)
 
     def __init__(self, expert: ScriptedExpert, goal: list[str]) -> None:
         super().__init__(expert, goal)
@@ -472,7 +473,7 @@ class PickPlace(Skill):
                 if near and abs(s.eef[2] - self.lift_z) < 0.03:
                     self.phase = "lower"
                 return a
-            place_z = surf + cfg.drop_gap + bottom_below_eef
+            place_z = surf + (self.drop_gap if self.drop_gap is not None else cfg.drop_gap) + bottom_below_eef
             target = np.array([*(s.eef[:2] + err_xy), place_z])
             a = x.move(target, yaw=None, grip=CLOSE, k=cfg.k_descend)
             if (
@@ -622,6 +623,7 @@ class Drawer(Articulated):
     name = "drawer"
     PUSH_AWAY = 0.3  # push pose: share of "away from the robot" in the finger direction
     PUSH_TILT = 1.7  # push pose: share of "down"
+    OPEN_AWAY = 0.5  # pull grasp: share of "away from the robot" in the finger direction
 
     def __init__(self, expert: ScriptedExpert, goal: list[str], joint: str | None = None) -> None:
         super().__init__(expert, goal, joint or _fixture_joint(expert.scene, goal[1]))
@@ -638,15 +640,43 @@ class Drawer(Articulated):
     def handle(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(centre, front point) of the geom that protrudes furthest along ``u`` (the handle bar)."""
         u = self.u
-        boxes = self.geom_boxes()
-        front = [float(np.max([lo @ u, hi @ u])) for lo, hi in boxes]
-        lo, hi = boxes[int(np.argmax(front))]
+        lo, hi = self._handle_box()
         c = (lo + hi) / 2
         return c, c + u * (np.abs(hi - lo) @ np.abs(u)) / 2
 
+    def _handle_box(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        boxes = self.geom_boxes()
+        return boxes[int(np.argmax([max(lo @ self.u, hi @ self.u) for lo, hi in boxes]))]
+
+    def _near_end(self, c: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The point of the handle bar nearest the robot's base, kept 2.5 cm inside the bar's ends."""
+        along = np.cross([0.0, 0.0, 1.0], self.u)
+        lo, hi = self._handle_box()
+        ends = sorted([float(lo @ along), float(hi @ along)])
+        if ends[1] - ends[0] < 0.05:
+            return c
+        want = float(np.clip(ROBOT_BASE_XY @ along[:2], ends[0] + 0.025, ends[1] - 0.025))
+        return c + (want - c @ along) * along
+
+    def _err(self, target: NDArray[np.float64]) -> float:
+        """Distance from the eef to ``target`` on the handle line: the offset along the bar does not
+        count while the eef is over the bar (1.5 cm from its ends), since the arm near its reach may not
+        slide along it."""
+        s = self.s
+        along = np.cross([0.0, 0.0, 1.0], self.u)
+        lo, hi = self._handle_box()
+        ends = sorted([float(lo @ along), float(hi @ along)])
+        d = s.eef - target
+        if ends[0] + 0.015 < s.eef @ along < ends[1] - 0.015:
+            d = d - (d @ along) * along
+        return float(np.linalg.norm(d))
+
     def _rot(self) -> NDArray[np.float64]:
-        if self.opening:  # fingers horizontal into the cabinet, closing vertically around the bar
-            return pitched(-self.u, np.array([0.0, 0.0, 1.0]))
+        if self.opening:  # fingers horizontal into the cabinet, closing vertically around the bar; also
+            # pointing away from the robot when the drawer opens sideways: the wrist stays within reach
+            a = -self.u - self.OPEN_AWAY * toward_base(self.handle()[0])
+            a[2] = 0.0
+            return pitched(a, np.array([0.0, 0.0, 1.0]))
         # push: fingers tilted 45 deg down into the cabinet; the hand stays up and back, clear of the
         # drawers above, and the wrist stays in reach
         c, _ = self.handle()
@@ -660,6 +690,8 @@ class Drawer(Articulated):
         if self.retries > self.cfg.max_retries:
             return None
         c, front = self.handle()
+        if self.opening:  # grasp the bar at its end nearest the robot (2.5 cm in): a stretched arm jams
+            c = self._near_end(c)
         rot = self._rot()
         grip = OPEN if self.opening else CLOSE
         if self.phase in ("pre", "align") and done:
@@ -679,13 +711,17 @@ class Drawer(Articulated):
         if self.phase == "align":
             target = c + u * (0.1 if self.opening else 0.05)
             a = x.move(target, grip=grip, rot=rot)
-            if np.linalg.norm(s.eef - target) < 0.01 and x.rot_error(rot) < np.deg2rad(6):
+            err = self._err(target)
+            # near the arm's reach the last centimetres may not come: go on once stalled close enough
+            if (err < 0.01 and x.rot_error(rot) < np.deg2rad(6)) or (
+                x.stalled and err < 0.03 and x.rot_error(rot) < np.deg2rad(8)
+            ):
                 self.phase = "insert" if self.opening else "push"
             return a
         if self.phase == "insert":
             target = c.copy()
             a = x.move(target, grip=OPEN, rot=rot, k=self.cfg.k_descend)
-            if np.linalg.norm(s.eef - target) < 0.006 or (x.stalled and np.linalg.norm(s.eef - target) < 0.02):
+            if self._err(target) < 0.006 or (x.stalled and self._err(target) < 0.02):
                 self.phase = "close"
             return a
         if self.phase == "close":
@@ -698,7 +734,7 @@ class Drawer(Articulated):
         if self.phase == "pull":
             target = c + u * 0.05
             a = x.move(target, grip=CLOSE, rot=rot)
-            if np.linalg.norm(s.eef - c) > 0.03 or s.width < EMPTY_WIDTH:  # slipped off the handle
+            if self._err(c) > 0.03 or s.width < EMPTY_WIDTH:  # slipped off the handle
                 self.retries += 1
                 self.phase = "release"
             elif done and self.q < -0.15 or (done and x.stalled):
@@ -714,10 +750,11 @@ class Drawer(Articulated):
                 self.retries += 1
                 self.phase = "back"
             return a
-        if self.phase == "release":
-            a = x.move(s.eef, grip=OPEN, rot=rot)
-            if s.width > MAX_WIDTH - 0.01 or (s.finger_speed < self.cfg.finger_settled and x.grip_cmd_held(OPEN)):
+        if self.phase == "release":  # open while backing off along the pull (the fingers slide off the bar)
+            if not hasattr(self, "back_target"):
                 self.back_target = s.eef + u * 0.06
+            a = x.move(self.back_target, grip=OPEN, rot=rot, k=0.5)
+            if s.width > MAX_WIDTH - 0.01 or (s.finger_speed < self.cfg.finger_settled and x.grip_cmd_held(OPEN)):
                 self.phase = "back"
             return a
         if self.phase == "back":
@@ -726,17 +763,12 @@ class Drawer(Articulated):
             a = x.move(self.back_target, grip=OPEN, rot=rot)
             if np.linalg.norm(s.eef - self.back_target) < 0.02:
                 if done:
-                    self.phase = "home"
+                    self.phase = "upright"
                 else:
                     del self.back_target
                     self.phase = "pre"
             return a
-        if self.phase == "home":  # toward the reset pose first: turning upright out here stretches the arm
-            a = x.move(x.home, grip=OPEN, rot=rot)
-            if np.linalg.norm(s.eef - x.home) < 0.05:
-                self.phase = "upright"
-            return a
-        if self.phase == "upright":  # back to top-down before the next skill
+        if self.phase == "upright":  # back to top-down on the way to the reset pose, before the next skill
             a = x.move(x.home, yaw=0.0, grip=OPEN, k=1.0)
             if x.yaw_error(0.0) < np.deg2rad(8):
                 return None
@@ -1156,6 +1188,7 @@ class Relocate(PickPlace):
     """Expert-only sub-goal ``["clear", obj, joint]``: move ``obj`` to a free table spot out of a drawer's way."""
 
     name = "relocate"
+    drop_gap = 0.04  # set down anywhere out of the way: a higher release saves the slow last centimetres
 
     def __init__(self, expert: ScriptedExpert, goal: list[str]) -> None:
         super().__init__(expert, goal)
@@ -1169,8 +1202,8 @@ class Relocate(PickPlace):
         return self.spot, s.surface_z(self.spot, exclude)
 
     def _choose_spot(self) -> NDArray[np.float64]:
-        """The nearest table point (within easy top-down reach) where the object's footprint keeps the
-        most room (up to 4 cm) from the drawer's sweep and every other body."""
+        """A near table point (within easy top-down reach) where the object's footprint keeps room (up
+        to 2.5 cm counts) from the drawer's sweep and every other body."""
         s = self.s
         lo, hi = s.bounds(self.obj)
         c, r = (lo[:2] + hi[:2]) / 2, 0.5 * float(np.max(hi[:2] - lo[:2]))
@@ -1178,16 +1211,33 @@ class Relocate(PickPlace):
         boxes = [sweep] + [tuple(b[:2] for b in s.bounds(n)) for n in s.bodies if n != self.obj]
         excl = s.robot_bodies | set(int(b) for b in s.bodies[self.obj])
         table = float(lo[2])
+        # the hand at the release pose must be clear too (a rim grasp holds the hand 10 cm to one side)
+        g = self.grasp
+        off = (g.pos - self.grasp_obj_pos) if g is not None else np.array([0.0, 0.0, hi[2] - lo[2]])
+        off[2] = (g.pos[2] - lo[2] if g is not None else off[2]) + (self.drop_gap or 0.0)
+        yaw = g.yaw if g is not None else 0.0
+        others = [s.geom_corners(k) for n in s.bodies if n != self.obj for k in s.geoms[n]]
+        # and clear of the open drawer, where it will be when the object is picked up again
+        m, jb = s.model, s.model.jnt_bodyid[s.model.joint(self.goal[2]).id]
+        z = [s.geom_corners(k)[:, 2] for k in range(m.ngeom) if m.geom_bodyid[k] == jb and m.geom_contype[k]]
+        zlo, zhi = min(v.min() for v in z), max(v.max() for v in z)
+        box_lo, box_hi = np.array([*sweep[0], zlo]), np.array([*sweep[1], zhi])
+        others.append(box_lo + (box_hi - box_lo) * (_SIGNS + 1) / 2)
+        others = np.array(others)
         best, best_score = None, -np.inf
         for radius in np.arange(0.06, 0.4, 0.02):
             for ang in np.deg2rad(np.arange(0, 360, 15)):
                 p = c + radius * np.array([np.cos(ang), np.sin(ang)])
-                if not (-0.35 < p[0] < 0.15 and -0.3 < p[1] < 0.3):
+                # within easy reach: farther out the arm reaches the drawer with its elbow straight and jams
+                if not (-0.35 < p[0] < 0.15 and -0.3 < p[1] < 0.3) or np.linalg.norm(p - ROBOT_BASE_XY) > 0.62:
                     continue
                 gap = min(float(np.linalg.norm(np.maximum(0.0, np.maximum(b[0] - p, p - b[1])))) for b in boxes) - r
                 if gap < 0.01 or abs(s.surface_z(p, excl) - table) > 0.01:
                     continue
-                score = min(gap, 0.04) - 0.05 * radius
+                hand = self._collision_cost(np.array([*(p + off[:2]), table + off[2]]), yaw, others)
+                if hand > 0.02:
+                    continue
+                score = min(gap, 0.025) - 0.1 * radius - hand  # it is picked up again from here: stay near
                 if score > best_score:
                     best, best_score = p, score
         if best is None:

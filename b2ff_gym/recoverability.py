@@ -41,6 +41,7 @@ class LabelConfig:
     seed: int = INSTANCE_SEED  # the committed files' seed
     cache: Path = Path("runs/instances/recoverability.jsonl")  # per-candidate results (resumable)
     write: bool = True  # write the labelled files into b2ff_gym/data/instances/
+    refresh: tuple[str, ...] = ()  # "Suite:task" whose cached results are recomputed (after an expert change)
 
 
 def _key(inst: dict[str, Any]) -> str:
@@ -124,7 +125,8 @@ def _work(job: tuple[str, list[dict[str, Any]]]) -> list[dict[str, Any]]:
         # recoverable: injected, then the expert finished the task (success before the injection
         # step means the failure never happened: not a usable instance either)
         res["recoverable"] = res["success"] and res["injected"]
-        out.append({"key": _key(inst), **res, "seconds": round(time.perf_counter() - t0, 2)})
+        row = {"key": _key(inst), "suite": suite, "task_id": inst["task_id"], **res}
+        out.append({**row, "seconds": round(time.perf_counter() - t0, 2)})
     env.close()
     return out
 
@@ -138,6 +140,18 @@ def label_instances(cfg: LabelConfig) -> dict[str, Any]:
             if line.strip():
                 row = json.loads(line)
                 cache[row["key"]] = row
+    refresh = set()
+    for item in cfg.refresh:
+        name, _, task = item.partition(":")
+        if not task.isdigit():
+            raise ValueError(f"refresh entries look like 'Goal:3', got {item!r}")
+        refresh.add((get_suite(name).name, int(task)))
+    fresh: set[str] = set()  # keys computed in this run
+
+    def stale(c: dict[str, Any]) -> bool:
+        k = _key(c)
+        return k not in cache or ((c["suite"], c["task_id"]) in refresh and k not in fresh)
+
     stats: dict[str, Any] = {}
     for s in cfg.suites:
         suite = get_suite(s).name
@@ -150,7 +164,7 @@ def label_instances(cfg: LabelConfig) -> dict[str, Any]:
                 cands = [(k, candidate(b, k, r, cfg.seed)) for k, b in enumerate(base) if chosen[k] is None]
                 if not cands:
                     break
-                todo = [c for _, c in cands if _key(c) not in cache]
+                todo = [c for _, c in cands if stale(c)]
                 by_task: dict[int, list[dict[str, Any]]] = {}
                 for c in todo:
                     by_task.setdefault(c["task_id"], []).append(c)
@@ -160,7 +174,8 @@ def label_instances(cfg: LabelConfig) -> dict[str, Any]:
                     with open(cfg.cache, "a") as f, mp.get_context("spawn").Pool(cfg.workers) as pool:
                         for rows in pool.imap_unordered(_work, jobs):
                             for row in rows:
-                                cache[row["key"]] = row
+                                cache[row["key"]] = row  # a later line of the cache file wins on reload
+                                fresh.add(row["key"])
                                 f.write(json.dumps(row) + "\n")
                             f.flush()
                             os.fsync(f.fileno())
