@@ -212,6 +212,7 @@ class PickPlace(Skill):
 
     name = "pick_place"
     drop_gap: float | None = None  # release height over the target surface (None: the config's)
+    min_part_depth = 0.01  # m: a part thinner than this across the fingers' faces is no grasp candidate
 
     def __init__(self, expert: ScriptedExpert, goal: list[str]) -> None:
         super().__init__(expert, goal)
@@ -309,7 +310,7 @@ class PickPlace(Skill):
                 for gi, c in enumerate(per_geom):
                     gh = np.ptp(c[:, 2])
                     wc, gc, ga = np.ptp(c[:, :2] @ close_dir[:2]), c[:, :2] @ close_dir[:2], c[:, :2] @ along[:2]
-                    if gh < 0.015 or wc > MAX_WIDTH - 0.012 or np.ptp(ga) < 0.01:
+                    if gh < 0.015 or wc > MAX_WIDTH - 0.012 or np.ptp(ga) < self.min_part_depth:
                         continue
                     xy = (gc.min() + wc / 2) * close_dir[:2] + (ga.min() + np.ptp(ga) / 2) * along[:2]
                     z = c[:, 2].max() - min(0.02, gh / 2)
@@ -328,6 +329,7 @@ class PickPlace(Skill):
                     cands.append((np.array([xy[0], xy[1], z]), 0.02, 0.02))
             for p, w, extra in cands:
                 cost = abs(yaw) * 0.02 + 0.3 * w + extra + self._collision_cost(p, yaw, others)
+                cost += self._grasp_cost(p, yaw, center)
                 # prefer rim points close to the robot base (reachable, less twisting)
                 cost += 0.01 * np.linalg.norm(p[:2] - np.array([-0.66, 0.0]))
                 if best is None or cost < best[0]:
@@ -342,6 +344,10 @@ class PickPlace(Skill):
             best = (0.0, Grasp(pos=np.array([xy[0], xy[1], hi[2] - min(0.02, height / 2)]), yaw=yaw, width=0.02))
         self.grasp_obj_pos = center
         return best[1]
+
+    def _grasp_cost(self, p: NDArray[np.float64], yaw: float, center: NDArray[np.float64]) -> float:
+        """Extra cost of grasping at ``p`` / ``yaw`` (object centre ``center``) for this skill's placement."""
+        return 0.0
 
     @staticmethod
     def _collision_cost(p: NDArray[np.float64], yaw: float, others: NDArray[np.float64]) -> float:
@@ -1246,6 +1252,138 @@ class Relocate(PickPlace):
 
 
 SKILLS["clear"] = Relocate
+
+
+def ray(scene: Scene, start: NDArray[np.float64], direction: NDArray[np.float64], exclude: set[int]) -> float:
+    """Distance from ``start`` along unit ``direction`` to the first geom not of a body in ``exclude``
+    (inf when nothing is hit)."""
+    gid = np.zeros(1, dtype=np.int32)
+    travelled, p = 0.0, np.asarray(start, float)
+    for _ in range(60):
+        dist = mujoco.mj_ray(scene.model, scene.data, p, direction, None, 1, -1, gid)
+        if dist < 0:
+            return float("inf")
+        if int(scene.model.geom_bodyid[int(gid[0])]) not in exclude:
+            return travelled + dist
+        travelled += dist + 1e-4
+        p = p + direction * (dist + 1e-4)
+    return travelled
+
+
+def enclosed(scene: Scene, region: str, exclude: set[int]) -> bool:
+    """A roof over the region's site (a microwave): the object must go in from the side."""
+    c = scene.site(region)
+    return scene.surface_z(c[:2], exclude) > c[2] + 0.02
+
+
+class Insert(PickPlace):
+    """``In`` a region under a roof (the microwave): grasp the object at its rear (a mug by its handle),
+    carry it to a staging point in front of the opening, slide it in along the opening's normal just
+    deep enough to be inside the region, set it down, and retreat. The hand stays outside the box."""
+
+    name = "insert"
+    min_part_depth = 0.008  # a mug handle's outer bar (9 mm) is the grasp that keeps the hand outside
+
+    def __init__(self, expert: ScriptedExpert, goal: list[str]) -> None:
+        super().__init__(expert, goal)
+        s = self.s
+        self.excl = set(int(b) for b in s.bodies[self.obj]) | s.robot_bodies
+        site = s.site(self.target)
+        # the opening: the horizontal direction from the region's centre that meets a wall latest (or
+        # never); n points into the box
+        best, n = -1.0, np.array([0.0, 1.0, 0.0])
+        for ang in np.deg2rad(np.arange(0, 360, 45)):
+            d = np.array([np.cos(ang), np.sin(ang), 0.0])
+            free = ray(s, site, d, self.excl)
+            if free > best:
+                best, n = free, -d
+        self.n = n
+        self.floor = s.surface_z(site[:2], self.excl, z0=site[2])
+        sid = s.model.site(self.target).id
+        half = np.abs(s.data.site_xmat[sid].reshape(3, 3) @ s.model.site_size[sid])
+        # final object position: inside the region by 1.5 cm along n (the region tests the object's origin)
+        depth = float(np.abs(half) @ np.abs(n))
+        self.final = site.copy()
+        self.final[:2] = site[:2] - n[:2] * (depth - 0.015)
+        # the box's collision geoms (for the hand's final pose)
+        sb = int(s.model.site_bodyid[sid])
+        owner = next(k for k, bs in s.bodies.items() if sb in set(int(b) for b in bs))
+        self.fixture = np.array([s.geom_corners(g) for g in s.geoms[owner]])
+        # the opening's face: where the roof ends, walking out from the region's centre along -n
+        t = 0.0
+        while t < 0.4 and s.surface_z(site[:2] - n[:2] * t, self.excl) > site[2] + 0.02:
+            t += 0.005
+        self.face = float(site[:2] @ n[:2]) - t
+
+    def _grasp_cost(self, p: NDArray[np.float64], yaw: float, center: NDArray[np.float64]) -> float:
+        # the hand where it will be once the object is in: it must not touch the box
+        final_eef = p + (self.final - self.s.pos(self.obj))
+        final_eef[2] = p[2] + (self.floor + 0.01 - self.s.bounds(self.obj)[0][2])
+        return self._collision_cost(final_eef, yaw, self.fixture) + 0.5 * float((p - center)[:2] @ self.n[:2])
+
+    def _stage(self) -> NDArray[np.float64]:
+        """Object position in front of the opening, 3 cm short of it along n."""
+        lo, hi = self.s.bounds(self.obj)
+        ahead = float(np.max(self.s.corners(self.obj)[:, :2] @ self.n[:2]) - self.s.pos(self.obj)[:2] @ self.n[:2])
+        st = self.final.copy()
+        st[:2] = self.final[:2] + self.n[:2] * ((self.face - 0.03 - ahead) - self.final[:2] @ self.n[:2])
+        return st
+
+    def _carry_z(self) -> float:
+        s = self.s
+        obj_lo, hi = s.bounds(self.obj)
+        below = s.eef[2] - obj_lo[2]
+        st = self._stage()
+        radius = 0.5 * float(np.max(hi[:2] - obj_lo[:2])) + 0.02
+        tallest = travel_height(s, s.pos(self.obj)[:2], st[:2], radius, skip={self.obj})
+        offset = s.eef[:2] - s.pos(self.obj)[:2]
+        hand_top = travel_height(s, s.eef[:2], st[:2] + offset, 0.11, skip={self.obj})
+        slide = self.floor + 0.02 + below  # the object's bottom 2 cm over the box's floor while sliding in
+        return float(max(tallest + self.cfg.clearance + below, hand_top + 0.01 - 0.024, slide))
+
+    def act(self) -> NDArray[np.float64] | None:
+        s, x = self.s, self.x
+        if self.phase not in ("carry", "insert", "lower"):
+            return super().act()
+        if not self._holding():
+            self._restart()
+            return super().act()
+        obj = s.pos(self.obj)
+        below = s.eef[2] - s.bounds(self.obj)[0][2]
+        if self.phase == "carry":  # to the staging point, at the height it slides in
+            err = self._stage()[:2] - obj[:2]
+            a = x.move(np.array([*(s.eef[:2] + err), self.lift_z]), yaw=None, grip=CLOSE)
+            if np.linalg.norm(err) < 0.01 and abs(s.eef[2] - self.lift_z) < 0.015:
+                self.slide_z = self.floor + 0.02 + below
+                self.phase = "insert"
+            return a
+        if self.phase == "insert":  # down to the sliding height, then straight in along n
+            err = self.final[:2] - obj[:2]
+            target = np.array([*(s.eef[:2] + err), self.slide_z])
+            if abs(s.eef[2] - self.slide_z) > 0.015:
+                target[:2] = s.eef[:2]
+            a = x.move(target, yaw=None, grip=CLOSE)
+            if np.linalg.norm(err) < 0.01 or (x.stalled and s.predicate(self.goal)):
+                self.phase = "lower"
+            return a
+        place_z = self.floor + 0.008 + below
+        a = x.move(np.array([s.eef[0], s.eef[1], place_z]), yaw=None, grip=CLOSE, k=self.cfg.k_descend)
+        if abs(s.eef[2] - place_z) < 0.008 or x.stalled:
+            self.phase = "release"
+        return a
+
+
+def _make_in(expert: ScriptedExpert, goal: list[str]) -> Skill:
+    s = expert.scene
+    drawer = mujoco.mj_name2id(s.model, mujoco.mjtObj.mjOBJ_JOINT, goal[2].replace("_region", "_level")) >= 0
+    if goal[2] in s.e.object_sites_dict and goal[1] in s.bodies and not drawer:  # a drawer is opened first
+        excl = set(int(b) for b in s.bodies[goal[1]]) | s.robot_bodies
+        if enclosed(s, goal[2], excl):
+            return Insert(expert, goal)
+    return PickPlace(expert, goal)
+
+
+SKILLS["in"] = _make_in
 
 
 def make_skill(expert: ScriptedExpert, goal: list[str]) -> Skill:

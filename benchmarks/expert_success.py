@@ -28,6 +28,9 @@ class Args:
     workers: int = 2  # processes (one env each)
     out: Path = Path("runs/bench/expert_success.jsonl")  # per-episode results (resumable)
     table: Path = Path("runs/bench/expert_success.md")  # per-task markdown table
+    # tabulate a clean collection instead of running: `b2ff collect-demos` pass 0 runs the same noise-free
+    # expert on init states 0..n-1 in order, so its sidecars are this sweep (no episode is run twice)
+    from_demos: Path | None = None
 
 
 def _run_task(job: tuple[str, int, list[int]]) -> list[dict]:
@@ -63,6 +66,17 @@ def main(args: Args) -> None:
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     done = {}
+    if args.from_demos is not None:
+        for s in args.suites:
+            name = get_suite(s).name
+            for p in sorted((args.from_demos / "shards" / name).glob("*.json")):
+                r = json.loads(p.read_text())
+                if r["attempt"] == 0 and r["noise_std"] == 0.0:
+                    done[(name, r["task_id"], r["init_state_id"])] = {**r, "phase": "", "source": str(p)}
+        if not done:
+            raise SystemExit(f"no clean pass-0 sidecars under {args.from_demos}/shards/<suite>/")
+        _table(args, done)
+        return
     if args.out.exists():
         for line in args.out.read_text().splitlines():
             r = json.loads(line)
@@ -86,15 +100,23 @@ def main(args: Args) -> None:
             os.fsync(f.fileno())
             bar.update(len(rows))
         bar.close()
+    _table(args, done)
+
+
+def _table(args: Args, done: dict) -> None:
+    from b2ff_gym.suites import get_suite, num_tasks, task_meta
+
     lines = [
         "| suite | task | instruction | success | episodes | mean steps | s / episode |",
         "|---|---|---|---|---|---|---|",
     ]
+    per_suite: dict[str, list[dict]] = {}
     for s in args.suites:
         name = get_suite(s).name
         for t in args.tasks or range(num_tasks(name)):
             n = min(args.n_init, task_meta(name, t)["n_init_states"])
             rs = [done[(name, t, i)] for i in range(n) if (name, t, i) in done]
+            per_suite.setdefault(s, []).extend(rs)
             if not rs:
                 continue
             sr = sum(r["success"] for r in rs) / len(rs)
@@ -105,6 +127,9 @@ def main(args: Args) -> None:
                 f"| {s} | {t} | {task_meta(name, t)['instruction']} | {sr:.0%}{flag} | {len(rs)} "
                 f"| {steps:.0f} | {sec:.2f} |"
             )
+    for s, rs in per_suite.items():  # per-suite mean over the episodes above
+        if rs:
+            lines.append(f"| {s} | all | suite mean | {sum(r['success'] for r in rs) / len(rs):.0%} | {len(rs)} | | |")
     table = "\n".join(lines)
     print(table)
     args.table.write_text(table + "\n")
