@@ -22,6 +22,8 @@ SAMPLE = [
     ("Goal", 5, (0,)),  # drag the plate (flat and wide: no grasp) in front of the stove
     ("Long", 7, (0,)),  # two objects into the basket: a sequence of sub-goals
     ("Long", 8, (0,)),  # two moka pots on one burner (handle grasps, free spot in the region)
+    ("Long", 9, (0,)),  # mug into the microwave from its open side (handle grasp), then close the door
+    ("Goal", 3, (1,)),  # bowl out of the drawer's way, open the drawer, put the bowl in
 ]
 
 
@@ -82,3 +84,25 @@ def test_unknown_predicate_raises_with_known_ones(cached_env):
     ex = ScriptedExpert(env, ExpertConfig())
     with pytest.raises(ValueError, match="no expert skill for goal predicate.*known: on, in"):
         make_skill(ex, ["levitate", "akita_black_bowl_1"])
+
+
+def test_roofed_region_gets_a_side_insertion(cached_env):
+    """The microwave's heating region has a roof: the expert finds its open side (-y, facing the robot's
+    side of the table), aims inside the region, and keeps the drawer regions (opened first) top-down."""
+    from b2ff_gym.expert import Insert, PickPlace
+
+    env = cached_env("B2FFLibero-Long-v0", obs_mode="state", task_id=9)
+    env.reset(seed=0, options={"init_state_id": 0})
+    ex = ScriptedExpert(env)
+    skill = make_skill(ex, ["in", "white_yellow_mug_1", "microwave_1_heating_region"])
+    assert isinstance(skill, Insert)
+    np.testing.assert_allclose(skill.n, [0.0, 1.0, 0.0], atol=1e-6)  # into the box along +y
+    site = ex.scene.site("microwave_1_heating_region")
+    assert 0.0 < skill.final[1] - (site[1] - 0.0835) < 0.03  # just inside the region's front bound
+    assert abs(skill.face - 0.251) < 0.01  # the roof's front edge
+    assert skill.floor == pytest.approx(0.945, abs=0.005)
+    env3 = cached_env("B2FFLibero-Goal-v0", obs_mode="state", task_id=3)
+    env3.reset(seed=0, options={"init_state_id": 0})
+    ex3 = ScriptedExpert(env3)
+    drawer_in = make_skill(ex3, ["in", "akita_black_bowl_1", "wooden_cabinet_1_top_region"])
+    assert type(drawer_in) is PickPlace
