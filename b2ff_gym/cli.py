@@ -26,17 +26,17 @@ def make_instances(cfg: MakeInstancesConfig) -> None:
         print(f"wrote {path}")
 
 
-def main() -> None:
-    cmd = tyro.extras.subcommand_cli_from_dict(
-        {
-            "demo": DemoConfig,
-            "make-instances": MakeInstancesConfig,
-            "collect-demos": CollectConfig,
-            "render-demos": RenderConfig,
-            "label-instances": LabelConfig,
-        },
-        prog="b2ff",
-    )
+COMMANDS: dict[str, type] = {
+    "demo": DemoConfig,
+    "make-instances": MakeInstancesConfig,
+    "collect-demos": CollectConfig,
+    "render-demos": RenderConfig,
+    "label-instances": LabelConfig,
+}
+
+
+def dispatch(cmd: object) -> bool:
+    """Run a parsed b2ff_gym command; False if ``cmd`` is not one of ``COMMANDS``."""
     if isinstance(cmd, DemoConfig):
         run_demo(cmd)
     elif isinstance(cmd, MakeInstancesConfig):
@@ -53,6 +53,14 @@ def main() -> None:
         from b2ff_gym.demos import render_demos
 
         render_demos(cmd)
+    else:
+        return False
+    return True
+
+
+def main() -> None:
+    """The benchmark's commands only (``b2ff_policy.cli`` adds the method's; it is the ``b2ff`` script)."""
+    dispatch(tyro.extras.subcommand_cli_from_dict(COMMANDS, prog="b2ff"))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,86 @@
+"""Demonstrations -> training arrays for the reference policy.
+
+Reads ``b2ff collect-demos`` suite files (``<demos>/<suite>.hdf5``) and turns every demo into
+features ``x`` (T, F), action labels (T, 7) and its task id. Samples are drawn per time step t:
+
+    foresight   x_t -> x_{t+L}                        (clamped at the demo's end)
+    action      (x_t, x_{t+kL}) -> a_{t:t+L}          k in 1..K: hindsight goals several chunks ahead
+
+Past the end, actions are padded with the last gripper command and a zero arm motion (hold still).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from b2ff_policy.reference.features import FeatureSpec
+
+
+@dataclasses.dataclass
+class DemoArrays:
+    """All demos of one suite, concatenated: per-step rows plus per-demo offsets."""
+
+    x: NDArray[np.float32]  # (N, F) features
+    actions: NDArray[np.float32]  # (N, 7) labels (the expert's clean action)
+    task: NDArray[np.int64]  # (N,) task id
+    start: NDArray[np.int64]  # (N,) row of the step's demo start
+    end: NDArray[np.int64]  # (N,) one past the demo's last row
+    instructions: dict[int, str]
+    n_demos: int
+
+    def sample(self, rng: np.random.Generator, batch: int, chunk: int, max_k: int) -> dict[str, NDArray[Any]]:
+        """A batch of (x_t, x_{t+L}, goal x_{t+kL}, a_{t:t+L}, task)."""
+        i = rng.integers(0, len(self.x), batch)
+        last = self.end[i] - 1
+        nxt = np.minimum(i + chunk, last)
+        k = rng.integers(1, max_k + 1, batch)
+        goal = np.minimum(i + k * chunk, last)
+        steps = i[:, None] + np.arange(chunk)[None, :]  # (B, L)
+        inside = steps <= last[:, None]
+        a = self.actions[np.minimum(steps, last[:, None])]
+        pad = np.zeros_like(a)
+        pad[..., 6] = self.actions[last, 6][:, None]  # hold the gripper, do not move the arm
+        a = np.where(inside[..., None], a, pad)
+        return {"x": self.x[i], "next": self.x[nxt], "goal": self.x[goal], "actions": a, "task": self.task[i]}
+
+
+def load_suite_demos(path: Path, spec: FeatureSpec, task_counts: dict[int, tuple[int, int]]) -> DemoArrays:
+    """Features and labels of every demo in ``path``; ``task_counts[task] = (n_objects, n_joints)``."""
+    import h5py
+
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: run `b2ff collect-demos` first (the README says how)")
+    xs, acts, tasks, starts, ends = [], [], [], [], []
+    instructions: dict[int, str] = {}
+    row = 0
+    with h5py.File(path, "r") as f:
+        keys = sorted(f["data"].keys())
+        for key in keys:
+            g = f["data"][key]
+            t = int(g.attrs["task_id"])
+            instructions[t] = str(g.attrs["instruction"])
+            n_obj, n_j = task_counts[t]
+            x = spec(g["obs/state"][()], g["obs/object_state"][()], n_obj, n_j)
+            n = len(x)
+            xs.append(x)
+            acts.append(np.asarray(g["actions"][()], np.float32))
+            tasks.append(np.full(n, t, np.int64))
+            starts.append(np.full(n, row, np.int64))
+            ends.append(np.full(n, row + n, np.int64))
+            row += n
+    if not xs:
+        raise ValueError(f"{path} holds no demos")
+    return DemoArrays(
+        x=np.concatenate(xs),
+        actions=np.concatenate(acts),
+        task=np.concatenate(tasks),
+        start=np.concatenate(starts),
+        end=np.concatenate(ends),
+        instructions=instructions,
+        n_demos=len(keys),
+    )

@@ -1,0 +1,71 @@
+"""The reference policy's networks (torch): a foresight head and a subgoal-conditioned action head.
+
+    foresight   x_t, task          -> x_{t+L}            (residual: predicts the normalised change)
+    action      x_t, v - x_t, task -> a_{t:t+L}  (L, 7)  (v: the subgoal, a milestone payload)
+
+Inputs are normalised with statistics stored in the checkpoint; the instruction enters as a learned
+per-task embedding (the suites' instructions are a closed set of 10; a sentence encoder would need
+hub weights, which nothing here may load).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import nn
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Sizes of the reference policy's networks."""
+
+    feature_dim: int = 0  # filled from the suite's FeatureSpec
+    n_tasks: int = 10  # tasks of the suite (one embedding each)
+    chunk_length: int = 10  # L: env steps per decision chunk
+    hidden: int = 512  # MLP width
+    depth: int = 3  # hidden layers per head
+    task_dim: int = 32  # task embedding size
+    dropout: float = 0.0  # on hidden layers
+
+
+def mlp(inp: int, out: int, hidden: int, depth: int, dropout: float) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    d = inp
+    for _ in range(depth):
+        layers += [nn.Linear(d, hidden), nn.LayerNorm(hidden), nn.GELU()]
+        if dropout > 0:
+            layers.append(nn.Dropout(dropout))
+        d = hidden
+    layers.append(nn.Linear(d, out))
+    return nn.Sequential(*layers)
+
+
+class ForesightNet(nn.Module):
+    """Both heads plus the normalisation buffers (saved with the weights)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        f, L = cfg.feature_dim, cfg.chunk_length
+        self.task = nn.Embedding(cfg.n_tasks, cfg.task_dim)
+        self.foresight = mlp(f + cfg.task_dim, f, cfg.hidden, cfg.depth, cfg.dropout)
+        self.action = mlp(2 * f + cfg.task_dim, L * 7, cfg.hidden, cfg.depth, cfg.dropout)
+        # normalisation: features x -> (x - mu) / sd; foresight change -> / dsd
+        self.register_buffer("mu", torch.zeros(f))
+        self.register_buffer("sd", torch.ones(f))
+        self.register_buffer("dsd", torch.ones(f))
+
+    def norm(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mu) / self.sd
+
+    def future(self, x: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
+        """(B, F) raw features -> (B, F) raw features one chunk ahead."""
+        h = torch.cat([self.norm(x), self.task(task)], -1)
+        return x + self.foresight(h) * self.dsd
+
+    def actions(self, x: torch.Tensor, v: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
+        """(B, F) features, (B, F) subgoal features -> (B, L, 7) actions (linear: the policy clips them
+        to [-1, 1]; the expert's labels sit on those bounds often, which a tanh could never reach)."""
+        h = torch.cat([self.norm(x), (v - x) / self.sd, self.task(task)], -1)
+        return self.action(h).view(-1, self.cfg.chunk_length, 7)

@@ -1,0 +1,118 @@
+"""``ReferencePolicy``: the trained reference foresight policy behind the ``ForesightPolicy`` protocol.
+
+State-based (reads ``obs["state"]`` and ``obs["object_state"]`` of a B2FF LIBERO env made with
+``obs_mode="state"``; no camera, no renderer). A milestone's payload is the predicted (F,) float32
+feature vector one chunk ahead (see ``features.py``): about 0.1-0.4 KiB, so a 12-milestone bank is a
+few KiB.
+"""
+
+from __future__ import annotations
+
+import difflib
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from b2ff_policy.protocol import ActionChunk, Milestone
+from b2ff_policy.reference.features import FeatureSpec
+
+
+class ReferencePolicy:
+    """Load with ``ReferencePolicy.load(checkpoint_dir)``; then ``reset(instruction)`` per episode."""
+
+    def __init__(self, net: Any, meta: dict[str, Any]) -> None:
+        import torch
+
+        self.net = net.eval()
+        self.meta = meta
+        self.suite: str = meta["suite"]
+        self.spec = FeatureSpec(**meta["features"])
+        self.instructions: list[str] = list(meta["instructions"])
+        self.task_counts = {int(t): tuple(c) for t, c in meta["task_counts"].items()}
+        self.chunk_length: int = int(meta["model"]["chunk_length"])
+        self.feature_dim: int = self.spec.dim
+        self.task_id: int | None = None
+        self._torch = torch
+        self._mu = net.mu.numpy().astype(np.float32)
+        self._sd = net.sd.numpy().astype(np.float32)
+
+    # ------------------------------------------------------------------ loading
+    @classmethod
+    def load(cls, path: str | Path) -> ReferencePolicy:
+        from safetensors.torch import load_file
+
+        from b2ff_policy.reference.model import ForesightNet, ModelConfig
+
+        path = Path(path)
+        if not (path / "config.json").exists() or not (path / "model.safetensors").exists():
+            raise FileNotFoundError(f"{path} is not a reference-policy checkpoint (config.json + model.safetensors)")
+        meta = json.loads((path / "config.json").read_text())
+        net = ForesightNet(ModelConfig(**meta["model"]))
+        net.load_state_dict(load_file(str(path / "model.safetensors")))
+        return cls(net, meta)
+
+    # ------------------------------------------------------------------ protocol
+    def reset(self, instruction: str, *, seed: int | None = None) -> None:
+        """Select the task of ``instruction`` (one of the suite's; the networks are deterministic, so
+        ``seed`` changes nothing)."""
+        if instruction not in self.instructions:
+            close = difflib.get_close_matches(instruction, self.instructions, n=1)
+            hint = f"; closest: {close[0]!r}" if close else ""
+            raise ValueError(f"instruction {instruction!r} is not a {self.suite} task of this checkpoint{hint}")
+        self.task_id = self.instructions.index(instruction)
+
+    def features(self, obs: dict[str, NDArray[Any]]) -> NDArray[np.float32]:
+        """(F,) features of an env observation (exact or suite-padded ``object_state``)."""
+        t = self._task()
+        n_obj, n_j = self.task_counts[t]
+        obj = np.asarray(obs["object_state"], np.float32)
+        if obj.shape[-1] == 7 * self.spec.n_slots + self.spec.n_joints and self.spec.n_slots != n_obj:
+            # padded layout (env made without task_id): objects, empty slots, then the joints
+            obj = np.concatenate([obj[: 7 * n_obj], obj[7 * self.spec.n_slots : 7 * self.spec.n_slots + n_j]])
+        elif obj.shape[-1] != 7 * n_obj + n_j:
+            raise ValueError(
+                f"object_state has {obj.shape[-1]} values; task {t} of {self.suite} expects {7 * n_obj + n_j} "
+                f"(or {7 * self.spec.n_slots + self.spec.n_joints} padded)"
+            )
+        return self.spec(obs["state"], obj, n_obj, n_j)[0]
+
+    def milestone_from_obs(self, obs: dict[str, NDArray[Any]]) -> Milestone:
+        return Milestone(payload=self.features(obs), index=0)
+
+    def imagine(self, milestone: Milestone) -> Milestone:
+        with self._torch.no_grad():
+            x = self._torch.from_numpy(np.asarray(milestone.payload, np.float32))[None]
+            nxt = self.net.future(x, self._task_tensor())[0].numpy()
+        idx = None if milestone.index is None else milestone.index + 1
+        return Milestone(payload=nxt.astype(np.float32), index=idx)
+
+    def act(self, obs: dict[str, NDArray[Any]], milestone: Milestone) -> ActionChunk:
+        return self._act(self.features(obs), np.asarray(milestone.payload, np.float32))
+
+    def predict(self, obs: dict[str, NDArray[Any]]) -> tuple[Milestone, ActionChunk]:
+        x = self.features(obs)
+        v = self.imagine(Milestone(payload=x)).payload
+        return Milestone(payload=v), self._act(x, v)
+
+    def encode(self, x: dict[str, NDArray[Any]] | Milestone) -> NDArray[np.float32]:
+        """Normalised features: the same space for observations and milestones."""
+        f = np.asarray(x.payload, np.float32) if isinstance(x, Milestone) else self.features(x)
+        return ((f - self._mu) / self._sd).astype(np.float32)
+
+    # ------------------------------------------------------------------ internals
+    def _task(self) -> int:
+        if self.task_id is None:
+            raise RuntimeError("call reset(instruction) before using the policy")
+        return self.task_id
+
+    def _task_tensor(self) -> Any:
+        return self._torch.tensor([self._task()], dtype=self._torch.long)
+
+    def _act(self, x: NDArray[np.float32], v: NDArray[np.float32]) -> ActionChunk:
+        t = self._torch
+        with t.no_grad():
+            a = self.net.actions(t.from_numpy(x)[None], t.from_numpy(v)[None], self._task_tensor())[0].numpy()
+        return np.clip(a, -1.0, 1.0).astype(np.float32)

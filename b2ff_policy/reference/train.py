@@ -1,0 +1,139 @@
+"""``b2ff train-policy``: train the reference foresight policy of one suite from its demos.
+
+    b2ff train-policy --suite Object                      # runs/policy/Object/ (safetensors + JSON)
+    b2ff train-policy --suite Object --preset debug       # 2 steps, seconds: a smoke test
+
+Deterministic for a seed (CPU). The checkpoint is ``model.safetensors`` (weights and normalisation)
+plus ``config.json`` (model sizes, feature layout, the suite's instructions, training config and
+final losses); never pickle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+PRESETS = ("default", "debug")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Train one suite's reference policy."""
+
+    suite: str = "Object"  # Object, Spatial, Goal or Long
+    preset: str = "default"  # "debug": 2 steps, tiny batch (CI smoke test)
+    demos: Path = Path("runs/demos")  # where <suite>.hdf5 from `b2ff collect-demos` lives
+    out: Path | None = None  # checkpoint dir (default: runs/policy/<suite>)
+    steps: int = 20000  # optimiser steps
+    batch: int = 1024  # samples per step
+    lr: float = 1e-3  # AdamW peak learning rate (cosine decay to 0)
+    weight_decay: float = 1e-4
+    hindsight_k: int = 1  # action-head goals x_{t+kL}, k uniform in 1..K (1: the next chunk only)
+    hidden: int = 512  # MLP width
+    depth: int = 3  # hidden layers per head
+    chunk_length: int = 10  # L
+    seed: int = 0
+    threads: int = 2  # torch CPU threads
+
+    def resolved(self) -> TrainConfig:
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset {self.preset!r} is not one of {', '.join(PRESETS)}")
+        cfg = self
+        if self.preset == "debug":
+            cfg = dataclasses.replace(cfg, steps=2, batch=32, hidden=32, depth=1)
+        if cfg.out is None:
+            from b2ff_gym.suites import get_suite
+
+            cfg = dataclasses.replace(cfg, out=Path("runs/policy") / get_suite(cfg.suite).name)
+        return cfg
+
+
+def suite_layout(suite: str) -> tuple[Any, dict[int, tuple[int, int]], list[str]]:
+    """(FeatureSpec, per-task (n_objects, n_joints), instructions by task id) of a suite."""
+    from b2ff_gym.suites import get_suite, num_tasks, suite_max_counts, task_meta
+    from b2ff_policy.reference.features import FeatureSpec
+
+    name = get_suite(suite).name
+    n_slots, n_joints = suite_max_counts(name)
+    counts, instr = {}, []
+    for t in range(num_tasks(name)):
+        m = task_meta(name, t)
+        counts[t] = (len(m["objects"]), len(m["articulation_joints"]))
+        instr.append(m["instruction"])
+    return FeatureSpec(n_slots, n_joints), counts, instr
+
+
+def train_policy(cfg: TrainConfig) -> Path:
+    """Train and write the checkpoint; returns its directory."""
+    import torch
+    from safetensors.torch import save_file
+    from tqdm import tqdm
+
+    from b2ff_gym.suites import get_suite
+    from b2ff_policy.reference.data import load_suite_demos
+    from b2ff_policy.reference.model import ForesightNet, ModelConfig
+
+    cfg = cfg.resolved()
+    assert cfg.out is not None
+    name = get_suite(cfg.suite).name
+    spec, counts, instructions = suite_layout(name)
+    data = load_suite_demos(cfg.demos / f"{name}.hdf5", spec, counts)
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    rng = np.random.default_rng(cfg.seed)
+    mcfg = ModelConfig(
+        feature_dim=spec.dim,
+        n_tasks=len(instructions),
+        chunk_length=cfg.chunk_length,
+        hidden=cfg.hidden,
+        depth=cfg.depth,
+    )
+    net = ForesightNet(mcfg)
+    # normalisation from the data (a constant feature keeps sd 1)
+    x = torch.from_numpy(data.x)
+    sd = x.std(0)
+    net.mu.copy_(x.mean(0))
+    net.sd.copy_(torch.where(sd > 1e-6, sd, torch.ones_like(sd)))
+    nxt = data.x[np.minimum(np.arange(len(data.x)) + cfg.chunk_length, data.end - 1)]
+    dsd = torch.from_numpy(nxt - data.x).std(0)
+    net.dsd.copy_(torch.where(dsd > 1e-6, dsd, torch.ones_like(dsd)))
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + np.cos(np.pi * min(s, cfg.steps) / cfg.steps)))
+    t0 = time.perf_counter()
+    bar = tqdm(range(cfg.steps), desc=f"train {name}", unit="step", disable=cfg.steps < 50)
+    losses: dict[str, float] = {}
+    for step in bar:
+        b = {k: torch.from_numpy(v) for k, v in data.sample(rng, cfg.batch, cfg.chunk_length, cfg.hindsight_k).items()}
+        pred_next = net.future(b["x"], b["task"])
+        l_fut = (((pred_next - b["next"]) / net.dsd) ** 2).mean()
+        l_act = ((net.actions(b["x"], b["goal"], b["task"]) - b["actions"]) ** 2).mean()
+        loss = l_fut + l_act
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % 50 == 0 or step == cfg.steps - 1:
+            losses = {"foresight": l_fut.item(), "action": l_act.item()}
+            bar.set_postfix(fut=f"{losses['foresight']:.4f}", act=f"{losses['action']:.4f}")
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(cfg.out / "model.safetensors"))
+    meta = {
+        "format": "b2ff-reference-policy/1",
+        "suite": name,
+        "model": dataclasses.asdict(mcfg),
+        "features": dataclasses.asdict(spec),
+        "task_counts": {str(t): list(c) for t, c in counts.items()},
+        "instructions": instructions,
+        "train": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(cfg).items()},
+        "data": {"demos": data.n_demos, "steps": int(len(data.x))},
+        "final_losses": losses,
+        "train_seconds": round(time.perf_counter() - t0, 1),
+    }
+    (cfg.out / "config.json").write_text(json.dumps(meta, indent=1) + "\n")
+    print(f"{cfg.out}: {data.n_demos} demos, {cfg.steps} steps in {meta['train_seconds']} s, losses {losses}")
+    return cfg.out

@@ -1,0 +1,124 @@
+"""Reference-policy nominal success per LIBERO task over its init states (issue 4, section 3).
+
+    python benchmarks/policy_success.py --suites Object                      # 10 tasks x 50 init states
+    python benchmarks/policy_success.py --suites Object --tasks 0 --n-init 10 --checkpoints runs/policy
+
+Standard (un-injected) LIBERO ids, joint mode only (no recovery). One JSONL line per episode in
+``runs/bench/policy_success.jsonl`` (resumable: finished (checkpoint, suite, task, init) are skipped);
+the per-task table with per-suite means is printed and written as markdown.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import time
+from pathlib import Path
+
+import tyro
+from tqdm import tqdm
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    suites: tuple[str, ...] = ("Object", "Spatial", "Goal", "Long")  # suites to evaluate
+    tasks: tuple[int, ...] = ()  # task ids (empty: all)
+    n_init: int = 50  # init states per task (the first n)
+    checkpoints: Path = Path("b2ff_policy/checkpoints")  # <dir>/<suite>/ (config.json + model.safetensors)
+    workers: int = 2  # processes (one env each)
+    out: Path = Path("runs/bench/policy_success.jsonl")  # per-episode results (resumable)
+    table: Path = Path("runs/bench/policy_success.md")  # per-task markdown table
+
+
+def _run_task(job: tuple[str, str, int, list[int]]) -> list[dict]:
+    import torch
+
+    from b2ff_gym.env import B2FFLiberoEnv
+    from b2ff_policy.reference.policy import ReferencePolicy
+    from b2ff_policy.rollout import run_policy_episode
+
+    torch.set_num_threads(1)
+    ckpt, suite, task, inits = job
+    policy = ReferencePolicy.load(ckpt)
+    env = B2FFLiberoEnv(suite, obs_mode="state", task_id=task, action_chunk=policy.chunk_length)
+    rows = []
+    for i in inits:
+        t0 = time.perf_counter()
+        ep = run_policy_episode(env, policy, {"task_id": task, "init_state_id": i})
+        rows.append(
+            {
+                "checkpoint": ckpt,
+                "suite": suite,
+                "task_id": task,
+                "init_state_id": i,
+                "success": ep["success"],
+                "steps": ep["steps"],
+                "error": ep["error"],
+                "seconds": round(time.perf_counter() - t0, 3),
+            }
+        )
+    env.close()
+    return rows
+
+
+def main(args: Args) -> None:
+    from b2ff_gym.suites import get_suite, num_tasks, task_meta
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    done = {}
+    if args.out.exists():
+        for line in args.out.read_text().splitlines():
+            r = json.loads(line)
+            done[(r["checkpoint"], r["suite"], r["task_id"], r["init_state_id"])] = r
+    jobs = []
+    for s in args.suites:
+        name = get_suite(s).name
+        ckpt = str(args.checkpoints / name)
+        if not (Path(ckpt) / "config.json").exists():
+            raise SystemExit(f"no checkpoint at {ckpt}: train one with `b2ff train-policy --suite {s}`")
+        for t in args.tasks or range(num_tasks(name)):
+            n = min(args.n_init, task_meta(name, t)["n_init_states"])
+            todo = [i for i in range(n) if (ckpt, name, t, i) not in done]
+            jobs += [(ckpt, name, t, todo[k : k + 10]) for k in range(0, len(todo), 10)]
+    total = sum(len(j[3]) for j in jobs)
+    if total:
+        with open(args.out, "a") as f, mp.get_context("spawn").Pool(args.workers) as pool:
+            bar = tqdm(total=total, desc="policy episodes", unit="ep")
+            for rows in pool.imap_unordered(_run_task, jobs):
+                for r in rows:
+                    f.write(json.dumps(r) + "\n")
+                    done[(r["checkpoint"], r["suite"], r["task_id"], r["init_state_id"])] = r
+                f.flush()
+                os.fsync(f.fileno())
+                bar.update(len(rows))
+            bar.close()
+    lines = ["| suite | task | instruction | success | episodes | mean steps |", "|---|---|---|---|---|---|"]
+    means = []
+    for s in args.suites:
+        name = get_suite(s).name
+        ckpt = str(args.checkpoints / name)
+        suite_rows = []
+        for t in args.tasks or range(num_tasks(name)):
+            n = min(args.n_init, task_meta(name, t)["n_init_states"])
+            rs = [done[(ckpt, name, t, i)] for i in range(n) if (ckpt, name, t, i) in done]
+            if not rs:
+                continue
+            suite_rows += rs
+            sr = sum(r["success"] for r in rs) / len(rs)
+            steps = sum(r["steps"] for r in rs) / len(rs)
+            lines.append(f"| {s} | {t} | {task_meta(name, t)['instruction']} | {sr:.0%} | {len(rs)} | {steps:.0f} |")
+        if suite_rows:
+            sr = sum(r["success"] for r in suite_rows) / len(suite_rows)
+            means.append(sr)
+            lines.append(f"| **{s}** | all | suite mean | **{sr:.1%}** | {len(suite_rows)} | |")
+    if means:
+        lines.append(f"| **all** | | mean over suites | **{sum(means) / len(means):.1%}** | | |")
+    table = "\n".join(lines)
+    print(table)
+    args.table.write_text(table + "\n")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

@@ -1,0 +1,110 @@
+"""Reference foresight policy: features, the debug training preset end to end, save/load equality."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from b2ff_policy.checker import check_foresight_policy  # noqa: E402
+from b2ff_policy.reference.features import FeatureSpec, quat_xyzw_to_rot6  # noqa: E402
+from b2ff_policy.reference.train import TrainConfig, suite_layout, train_policy  # noqa: E402
+
+
+def test_rot6_of_identity_and_a_yaw():
+    np.testing.assert_allclose(quat_xyzw_to_rot6([0, 0, 0, 1]), [1, 0, 0, 0, 1, 0], atol=1e-7)
+    s = np.sin(np.pi / 4)
+    np.testing.assert_allclose(quat_xyzw_to_rot6([0, 0, s, s]), [0, 1, 0, -1, 0, 0], atol=1e-6)  # 90 deg yaw
+
+
+def test_features_relative_positions_and_padding():
+    spec = FeatureSpec(n_slots=3, n_joints=2)
+    state = np.zeros(16, np.float32)
+    state[:3] = [0.1, 0.2, 1.0]
+    state[6] = 1.0
+    obj = np.array([0.3, 0.2, 0.9, 0, 0, 0, 1, -0.5], np.float32)  # one object, one joint
+    x = spec(state, obj, 1, 1)[0]
+    assert x.shape == (spec.dim,) == (11 + 36 + 2,)
+    np.testing.assert_allclose(x[11:14], [0.3, 0.2, 0.9])
+    np.testing.assert_allclose(x[14:17], [0.2, 0.0, -0.1], atol=1e-6)  # object - eef
+    assert not x[23:47].any()  # empty slots stay zero
+    assert x[47] == pytest.approx(-0.5) and x[48] == 0.0
+    with pytest.raises(ValueError, match="4 objects"):
+        spec(state, np.zeros(28, np.float32), 4, 0)
+
+
+def _fake_suite_file(path, n_tasks=2, demos=3, T=40):
+    """A robomimic-like Object suite file with smooth synthetic motions (no MuJoCo)."""
+    import h5py
+
+    rng = np.random.default_rng(0)
+    with h5py.File(path, "w") as f:
+        g = f.create_group("data")
+        for t in range(n_tasks):
+            for d in range(demos):
+                k = g.create_group(f"demo_{t:02d}_{d:02d}_0")
+                s = np.zeros((T, 16), np.float32)
+                s[:, :3] = np.linspace([0, 0, 1], [0.2 * (t + 1), 0.1, 0.9], T) + rng.normal(0, 1e-3, (T, 3))
+                s[:, 6] = 1.0
+                o = np.zeros((T, 49), np.float32)
+                o[:, :3] = [0.2 * (t + 1), 0.1, 0.9]
+                o[:, 6::7] = 1.0
+                a = np.zeros((T, 7), np.float32)
+                a[:, :3] = np.clip(np.diff(s[:, :3], axis=0, append=s[-1:, :3]) * 50, -1, 1)
+                a[:, 6] = np.where(np.arange(T) > T // 2, 1.0, -1.0)
+                k.create_dataset("obs/state", data=s)
+                k.create_dataset("obs/object_state", data=o)
+                k.create_dataset("actions", data=a)
+                k.attrs["task_id"] = t
+                _, _, instr = suite_layout("Object")
+                k.attrs["instruction"] = instr[t]
+
+
+def test_debug_preset_trains_saves_and_loads_exactly(tmp_path):
+    from b2ff_policy.reference.policy import ReferencePolicy
+
+    _fake_suite_file(tmp_path / "Object.hdf5")
+    out = train_policy(TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "ckpt"))
+    meta = json.loads((out / "config.json").read_text())
+    assert meta["format"] == "b2ff-reference-policy/1" and meta["data"]["demos"] == 6
+    assert not list(out.glob("*.pt")) and not list(out.glob("*.pkl"))  # safetensors + JSON only
+    _, _, instr = suite_layout("Object")
+    obs = []
+    for k in range(2):
+        s = np.zeros(16, np.float32)
+        s[:3] = [0.05 * k, 0.0, 1.0]
+        s[6] = 1.0
+        o = np.zeros(49, np.float32)
+        o[:3] = [0.2, 0.1, 0.9]
+        obs.append({"state": s, "object_state": o})
+    a, b = ReferencePolicy.load(out), ReferencePolicy.load(out)
+    report = check_foresight_policy(a, obs, instr[0])
+    assert report["chunk_length"] == 10 and report["feature_dim"] == a.spec.dim
+    for p in (a, b):
+        p.reset(instr[0])
+    va, ca = a.predict(obs[1])
+    vb, cb = b.predict(obs[1])
+    assert va.equals(vb) and np.array_equal(ca, cb)  # save/load: exactly equal outputs
+    # a second training run with the same seed gives the same weights
+    out2 = train_policy(TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "ckpt2"))
+    assert (out / "model.safetensors").read_bytes() == (out2 / "model.safetensors").read_bytes()
+
+
+def test_unknown_instruction_names_the_closest(tmp_path):
+    from b2ff_policy.reference.policy import ReferencePolicy
+
+    _fake_suite_file(tmp_path / "Object.hdf5", n_tasks=1, demos=1)
+    out = train_policy(TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "c"))
+    p = ReferencePolicy.load(out)
+    with pytest.raises(ValueError, match="closest: 'pick up the alphabet soup"):
+        p.reset("pick up the alphabet soup and place it in the bin")
+    with pytest.raises(RuntimeError, match="reset"):
+        p.features({"state": np.zeros(16), "object_state": np.zeros(49)})
+
+
+def test_missing_demo_file_says_how_to_make_it(tmp_path):
+    with pytest.raises(FileNotFoundError, match="b2ff collect-demos"):
+        train_policy(TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "c"))
