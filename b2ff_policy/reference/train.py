@@ -29,12 +29,12 @@ class TrainConfig:
     preset: str = "default"  # "debug": 2 steps, tiny batch (CI smoke test)
     demos: Path = Path("runs/demos")  # where <suite>.hdf5 from `b2ff collect-demos` lives
     out: Path | None = None  # checkpoint dir (default: runs/policy/<suite>)
-    steps: int = 20000  # optimiser steps
-    batch: int = 1024  # samples per step
+    steps: int = 10000  # optimiser steps
+    batch: int = 256  # samples per step
     lr: float = 1e-3  # AdamW peak learning rate (cosine decay to 0)
     weight_decay: float = 1e-4
     hindsight_k: int = 1  # action-head goals x_{t+kL}, k uniform in 1..K (1: the next chunk only)
-    hidden: int = 512  # MLP width
+    hidden: int = 256  # MLP width
     depth: int = 3  # hidden layers per head
     chunk_length: int = 10  # L
     seed: int = 0

@@ -1,0 +1,138 @@
+"""``RecoveryWrapper``: B2FF inference, paper Algorithm 1 (App. A.2).
+
+    B <- BuildBank(pi, I, o_0, M)                              before any action
+    for each decision chunk t:
+        observe o_t, update H_t
+        if r = 0 and (f <- TriggerIndex(t)) exists:
+            C_f <- BuildCandidates(B, f, Delta);  v* <- rule(o_t, H_t, C_f);  r <- W
+        if r > 0:  a_t ~ pi(a | I, o_t; v <- v*);  r <- r - 1         action-only mode
+        else:      (v_t, a_t) ~ pi(v, a | I, o_t)                       joint mode
+        execute a_t
+
+The wrapper is itself a policy: ``reset(instruction, seed=)`` then ``step(obs, info) -> (L, 7)`` per
+decision point. ``record`` holds the episode's bank, f, candidates, scores, the chosen offset and which
+mode produced each chunk.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import numpy as np
+
+from b2ff_policy.bank import BankConfig, FamiliarFutureBank
+from b2ff_policy.protocol import ActionChunk, ForesightPolicy, Observation
+from b2ff_policy.rules import RecoveryContext, Selection, SelectionRule
+from b2ff_policy.triggers import Trigger
+
+
+@dataclasses.dataclass(frozen=True)
+class RecoveryConfig:
+    """Recovery protocol (paper Sec. 4.1 defaults)."""
+
+    bank: BankConfig = BankConfig()  # M = 12, Delta = {-1, 0, +1, +2, +4}
+    window: int = 5  # W: action-only chunks with v* held fixed
+    history: int = 4  # |H_f|: observations kept at decision points
+    retrigger: bool = False  # may a later trigger start another window? (off = the paper's protocol)
+
+
+@dataclasses.dataclass
+class EpisodeRecord:
+    """What happened in one wrapped episode (for reports, filmstrips and the oracle dataset)."""
+
+    instruction: str = ""
+    bank: FamiliarFutureBank | None = None
+    modes: list[str] = dataclasses.field(default_factory=list)  # per chunk: "joint" | "action-only"
+    recoveries: list[dict[str, Any]] = dataclasses.field(default_factory=list)  # one per window
+    bank_seconds: float = 0.0
+
+    @property
+    def f(self) -> int | None:
+        return self.recoveries[0]["f"] if self.recoveries else None
+
+    @property
+    def chosen_offset(self) -> int | None:
+        return self.recoveries[0]["offset"] if self.recoveries else None
+
+
+class RecoveryWrapper:
+    """Wrap a frozen ``ForesightPolicy`` with a selection rule and a trigger (Algorithm 1)."""
+
+    def __init__(
+        self, policy: ForesightPolicy, rule: SelectionRule, trigger: Trigger, config: RecoveryConfig | None = None
+    ) -> None:
+        self.policy, self.rule, self.trigger = policy, rule, trigger
+        self.config = config or RecoveryConfig()
+        if self.config.window < 1 or self.config.history < 1:
+            raise ValueError(f"window and history must be >= 1, got {self.config.window}, {self.config.history}")
+        self.chunk_length = policy.chunk_length
+        self.record = EpisodeRecord()
+        self._reset_state(seed=None)
+
+    def _reset_state(self, seed: int | None) -> None:
+        self.t = 0  # decision chunks generated so far
+        self.r = 0  # recovery chunks left
+        self.fired = False
+        self.selection: Selection | None = None
+        self.ctx: RecoveryContext | None = None
+        self.history: list[Observation] = []
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, instruction: str, *, seed: int | None = None) -> None:
+        """Start an episode; the bank is built from the first observation given to ``step``."""
+        self.policy.reset(instruction, seed=seed)
+        self.trigger.reset()
+        self._reset_state(seed)
+        self.record = EpisodeRecord(instruction=instruction)
+
+    def step(self, obs: Observation, info: dict[str, Any] | None = None) -> ActionChunk:
+        """The action chunk for this decision point (``info``: the env's last info, for the trigger)."""
+        cfg, info = self.config, info or {}
+        if self.t == 0:  # BuildBank from the clean o_0, before the first action
+            t0 = time.perf_counter()
+            self.record.bank = FamiliarFutureBank.build(self.policy, obs, cfg.bank.size)
+            self.record.bank_seconds = time.perf_counter() - t0
+        self.t += 1
+        self.history = (self.history + [obs])[-cfg.history :]
+        if self.r == 0 and (not self.fired or cfg.retrigger):
+            f = self.trigger.index(self.t, obs, info)
+            if f is not None and (not self.fired or f != self.record.recoveries[-1]["f"]):
+                self._enter_recovery(f, obs)
+        if self.r > 0:
+            assert self.selection is not None and self.ctx is not None
+            k = cfg.window - self.r
+            v = self.rule.chunk_milestone(self.selection, k, obs, self.ctx)
+            a = self.policy.act(obs, v)
+            self.r -= 1
+            self.record.modes.append("action-only")
+        else:
+            _, a = self.policy.predict(obs)
+            self.record.modes.append("joint")
+        return a
+
+    def _enter_recovery(self, f: int, obs: Observation) -> None:
+        bank = self.record.bank
+        assert bank is not None
+        t0 = time.perf_counter()
+        cands = bank.candidates(f, self.config.bank.offsets) if self.rule.uses_bank else []
+        ctx = RecoveryContext(self.policy, f, obs, list(self.history), cands, self.rng)
+        sel = self.rule.select(ctx)
+        self.fired = True
+        entry: dict[str, Any] = {
+            "f": f,
+            "t": self.t,
+            "rule": self.rule.name,
+            "candidate_indices": [c.index for c in cands],
+            "candidate_offsets": [c.offset for c in cands],
+            "chosen": sel.candidate,
+            "offset": cands[sel.candidate].offset if sel.candidate is not None else None,
+            "scores": sel.scores,
+            "recovering": sel.milestone is not None,
+            "select_seconds": time.perf_counter() - t0,
+        }
+        self.record.recoveries.append(entry)
+        if sel.milestone is None:  # no-fix: stay nominal
+            return
+        self.selection, self.ctx, self.r = sel, ctx, self.config.window

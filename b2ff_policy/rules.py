@@ -1,0 +1,176 @@
+"""Recovery-time selection rules (paper App. F, "Summary of recovery-time selection rules").
+
+Every deployable rule sees the same recovery context (o_f, H_f, C_f, encodings) and decides the visual
+condition of the W recovery chunks; they differ only in that condition. Rules are registered objects,
+created by name (``make_rule("fixed-current")``); an unknown name raises with the closest match.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from b2ff_policy.bank import Candidate
+from b2ff_policy.protocol import ForesightPolicy, Milestone, Observation
+
+
+@dataclasses.dataclass
+class RecoveryContext:
+    """What a rule may look at when recovery starts at chunk index f."""
+
+    policy: ForesightPolicy
+    f: int  # recovery entry index (decision chunks, 1-based)
+    obs: Observation  # o_f
+    history: list[Observation]  # H_f: the last observations at decision points (oldest first, o_f last)
+    candidates: list[Candidate]  # C_f
+    rng: np.random.Generator  # seeded per episode
+
+    def encodings(self) -> NDArray[np.float32]:
+        """(|C_f|, D) frozen features of the candidates (App. C.1)."""
+        return np.stack([self.policy.encode(c.milestone) for c in self.candidates])
+
+
+@dataclasses.dataclass
+class Selection:
+    """A rule's decision: ``milestone`` held for the window (None: stay nominal, i.e. no recovery);
+    ``candidate`` its position in C_f (None when not from the bank); ``scores`` per candidate if any."""
+
+    milestone: Milestone | None
+    candidate: int | None = None
+    scores: list[float] | None = None
+
+
+class SelectionRule(Protocol):
+    """Chooses the recovery visual condition. ``chunk_milestone`` may vary it per recovery chunk."""
+
+    name: str
+    uses_bank: bool
+
+    def select(self, ctx: RecoveryContext) -> Selection: ...
+
+    def chunk_milestone(self, sel: Selection, k: int, obs: Observation, ctx: RecoveryContext) -> Milestone:
+        """The milestone for recovery chunk k (0-based) of the window: v* for every paper rule."""
+        ...
+
+
+class _Rule:
+    name = ""
+    uses_bank = True
+
+    def select(self, ctx: RecoveryContext) -> Selection:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def chunk_milestone(self, sel: Selection, k: int, obs: Observation, ctx: RecoveryContext) -> Milestone:
+        assert sel.milestone is not None
+        return sel.milestone  # held fixed for all W chunks (Algorithm 1)
+
+
+def _by_offset(ctx: RecoveryContext, want: int) -> Selection:
+    """The candidate with offset ``want``; if that index fell outside the bank (only possible below 1),
+    the valid candidate whose offset is nearest (ties: the later one)."""
+    if not ctx.candidates:
+        raise ValueError(f"empty candidate set at f={ctx.f}")
+    best = min(
+        range(len(ctx.candidates)), key=lambda i: (abs(ctx.candidates[i].offset - want), -ctx.candidates[i].offset)
+    )
+    return Selection(ctx.candidates[best].milestone, best)
+
+
+class NoFix(_Rule):
+    """UD-VLA baseline: nominal execution, no explicit recovery."""
+
+    name, uses_bank = "no-fix", False
+
+    def select(self, ctx: RecoveryContext) -> Selection:
+        return Selection(None)
+
+
+class FailedStateReplan(_Rule):
+    """One future re-predicted from the failed observation o_f, held for the window."""
+
+    name, uses_bank = "replan", False
+
+    def select(self, ctx: RecoveryContext) -> Selection:
+        v, _ = ctx.policy.predict(ctx.obs)
+        return Selection(v)
+
+
+class FixedOffset(_Rule):
+    def __init__(self, name: str, offset: int) -> None:
+        self.name, self.offset = name, offset
+
+    def select(self, ctx: RecoveryContext) -> Selection:
+        return _by_offset(ctx, self.offset)
+
+
+class RandomCandidate(_Rule):
+    """A uniformly sampled valid candidate (seeded per episode)."""
+
+    name = "random"
+
+    def select(self, ctx: RecoveryContext) -> Selection:
+        i = int(ctx.rng.integers(len(ctx.candidates)))
+        return Selection(ctx.candidates[i].milestone, i)
+
+
+class VisualNearest(_Rule):
+    """The candidate most similar to o_f (cosine in the policy's frozen feature space)."""
+
+    name = "visual-nearest"
+
+    def select(self, ctx: RecoveryContext) -> Selection:
+        z = ctx.policy.encode(ctx.obs)
+        c = ctx.encodings()
+        cos = c @ z / (np.linalg.norm(c, axis=1) * np.linalg.norm(z) + 1e-12)
+        i = int(np.argmax(cos))
+        return Selection(ctx.candidates[i].milestone, i, [float(s) for s in cos])
+
+
+class JitteredNominal(_Rule):
+    """Control the paper lacks: each recovery chunk's subgoal is re-predicted from the current observation
+    and perturbed with seeded Gaussian noise (std ``sigma`` in the policy's payload units, times the
+    payload's own scale). Any gain from milestone *selection* must beat this."""
+
+    name, uses_bank = "jittered-nominal", False
+
+    def __init__(self, sigma: float = 0.1) -> None:
+        self.sigma = sigma
+
+    def select(self, ctx: RecoveryContext) -> Selection:
+        v, _ = ctx.policy.predict(ctx.obs)
+        p = np.asarray(v.payload)
+        if p.dtype.kind != "f":
+            raise ValueError("jittered-nominal needs a continuous milestone payload (float)")
+        return Selection(v)
+
+    def chunk_milestone(self, sel: Selection, k: int, obs: Observation, ctx: RecoveryContext) -> Milestone:
+        v, _ = ctx.policy.predict(obs)
+        p = np.asarray(v.payload)
+        scale = np.abs(p - np.asarray(ctx.policy.milestone_from_obs(obs).payload)) + 1e-3
+        noisy = p + ctx.rng.normal(0.0, self.sigma, p.shape) * scale
+        return Milestone(payload=noisy.astype(p.dtype))
+
+
+RULES: dict[str, Any] = {
+    "no-fix": NoFix,
+    "replan": FailedStateReplan,
+    "fixed-previous": lambda: FixedOffset("fixed-previous", -1),
+    "fixed-current": lambda: FixedOffset("fixed-current", 0),
+    "fixed-near": lambda: FixedOffset("fixed-near", +1),
+    "random": RandomCandidate,
+    "visual-nearest": VisualNearest,
+    "jittered-nominal": JitteredNominal,
+}
+
+
+def make_rule(name: str, **kwargs: Any) -> SelectionRule:
+    """A registered rule by name (``RULES``); unknown names raise with the closest match."""
+    if name not in RULES:
+        close = difflib.get_close_matches(name, list(RULES), n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ValueError(f"unknown selection rule {name!r}{hint}; known: {', '.join(RULES)}")
+    return RULES[name](**kwargs)

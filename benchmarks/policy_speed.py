@@ -1,0 +1,76 @@
+"""Per-call CPU latency of a foresight policy (issue 4, section 4): predict, act, imagine, encode, and a
+12-milestone familiar-future bank (paper: joint 7.47 s, action-only 2.15 s, bank 190 s on a GPU).
+
+    python benchmarks/policy_speed.py --checkpoint b2ff_policy/checkpoints/Object
+
+Observations come from a real env reset (no renderer). Writes ``runs/bench/policy_speed.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import statistics
+import time
+from pathlib import Path
+
+import tyro
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    checkpoint: Path = Path("b2ff_policy/checkpoints/Object")  # a ReferencePolicy checkpoint dir
+    task_id: int = 0
+    repeats: int = 200  # timed calls per method
+    bank_size: int = 12  # M (paper Sec. 4.1)
+    threads: int = 1  # torch CPU threads
+    out: Path = Path("runs/bench/policy_speed.json")
+
+
+def _time(fn, repeats: int) -> dict[str, float]:
+    fn()  # warm-up
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return {"median_ms": round(statistics.median(ts), 3), "p90_ms": round(sorted(ts)[int(0.9 * len(ts))], 3)}
+
+
+def main(args: Args) -> None:
+    import torch
+
+    from b2ff_gym.env import B2FFLiberoEnv
+    from b2ff_policy.reference.policy import ReferencePolicy
+
+    torch.set_num_threads(args.threads)
+    p = ReferencePolicy.load(args.checkpoint)
+    env = B2FFLiberoEnv(p.suite, obs_mode="state", task_id=args.task_id, action_chunk=p.chunk_length)
+    obs, info = env.reset(seed=0, options={"init_state_id": 0})
+    p.reset(info["instruction"])
+    v, _ = p.predict(obs)
+
+    def bank() -> None:
+        m = p.milestone_from_obs(obs)
+        for _ in range(args.bank_size):
+            m = p.imagine(m)
+
+    res = {
+        "checkpoint": str(args.checkpoint),
+        "threads": args.threads,
+        "predict": _time(lambda: p.predict(obs), args.repeats),
+        "act": _time(lambda: p.act(obs, v), args.repeats),
+        "imagine": _time(lambda: p.imagine(v), args.repeats),
+        "encode": _time(lambda: p.encode(obs), args.repeats),
+        f"bank_{args.bank_size}": _time(bank, max(10, args.repeats // 10)),
+        "milestone_bytes": v.nbytes,
+        "bank_bytes": v.nbytes * args.bank_size,
+    }
+    env.close()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(res, indent=1) + "\n")
+    print(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
