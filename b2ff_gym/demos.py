@@ -46,6 +46,9 @@ class CollectConfig:
     workers: int = 2  # processes, one env each
     seed: int = 0  # base seed of the noise
     out: Path = Path("runs/demos")  # <out>/<suite>.hdf5 and <out>/shards/
+    # "init-states": LIBERO's 50 standard init states (the evaluation ones); "sampled": fresh placements
+    # from LIBERO's own samplers (placement seed = PLACEMENT_SEED_BASE + slot), so the 50 stay held out
+    placements: str = "init-states"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,12 +65,19 @@ class RenderConfig:
 
 
 # ---------------------------------------------------------------------- one episode
+PLACEMENTS = ("init-states", "sampled")
+PLACEMENT_SEED_BASE = 100_000  # sampled placement slot i uses seed PLACEMENT_SEED_BASE + i
+
+
 def demo_key(task_id: int, init_state_id: int, attempt: int) -> str:
     return f"demo_{task_id:02d}_{init_state_id:02d}_{attempt}"
 
 
-def collect_episode(env: Any, task_id: int, init_state_id: int, *, noise_std: float, seed: int) -> dict[str, Any]:
-    """Run the expert once; returns arrays (see module doc) and ``success``.
+def collect_episode(
+    env: Any, task_id: int, init_state_id: int, *, noise_std: float, seed: int, placement_seed: int | None = None
+) -> dict[str, Any]:
+    """Run the expert once; returns arrays (see module doc) and ``success``. With ``placement_seed`` the
+    episode starts from a freshly sampled placement instead of init state ``init_state_id``.
 
     With ``noise_std > 0`` the executed arm action is the expert's plus N(0, std^2) (gripper untouched)
     and the label is the expert's clean action (DART, Laskey et al. 2017).
@@ -75,7 +85,8 @@ def collect_episode(env: Any, task_id: int, init_state_id: int, *, noise_std: fl
     from b2ff_gym.expert import ScriptedExpert
 
     rng = np.random.default_rng(seed)
-    obs, info = env.reset(seed=seed, options={"task_id": task_id, "init_state_id": init_state_id})
+    start = {"init_state_id": init_state_id} if placement_seed is None else {"placement_seed": placement_seed}
+    obs, info = env.reset(seed=seed, options={"task_id": task_id, **start})
     raw = env.unwrapped.raw_env
     expert = ScriptedExpert(env)
     rec: dict[str, list[Any]] = {k: [] for k in ("actions", "executed_actions", "states", "state", "object_state")}
@@ -139,9 +150,11 @@ def _collect_job(job: dict[str, Any]) -> list[dict[str, Any]]:
     d = _shard_dir(out, suite)
     d.mkdir(parents=True, exist_ok=True)
     summaries = []
+    sampled = job.get("placements", "init-states") == "sampled"
     for init_id, attempt, noise, seed in job["attempts"]:
         t0 = time.perf_counter()
-        ep = collect_episode(env, task, init_id, noise_std=noise, seed=seed)
+        pseed = PLACEMENT_SEED_BASE + init_id if sampled else None
+        ep = collect_episode(env, task, init_id, noise_std=noise, seed=seed, placement_seed=pseed)
         key = demo_key(task, init_id, attempt)
         summary = {
             "suite": suite,
@@ -150,6 +163,7 @@ def _collect_job(job: dict[str, Any]) -> list[dict[str, Any]]:
             "attempt": attempt,
             "noise_std": noise,
             "seed": seed,
+            "placement_seed": pseed,  # None: init_state_id is one of LIBERO's standard init states
             "success": ep["success"],
             "steps": ep["steps"],
             "seconds": round(time.perf_counter() - t0, 3),
@@ -163,6 +177,8 @@ def _collect_job(job: dict[str, Any]) -> list[dict[str, Any]]:
                     g.create_dataset(k, data=v)
                 for k in ("task_id", "init_state_id", "noise_std", "seed", "instruction"):
                     g.attrs[k] = summary[k]
+                ps = summary["placement_seed"]
+                g.attrs["placement_seed"] = -1 if ps is None else ps
                 g.attrs["num_samples"] = ep["steps"]
 
             _write_h5_atomic(d / f"{key}.hdf5", fill)
@@ -185,7 +201,10 @@ def _plan_attempts(
     many attempts as demos are missing, from the lowest pass with unvisited init states. The plan is
     a function of the finished attempts only, so a resumed collection ends with the same demos.
     """
-    n_init = task_meta(suite, task)["n_init_states"]
+    if cfg.placements not in PLACEMENTS:
+        raise ValueError(f"placements {cfg.placements!r} is not one of {', '.join(PLACEMENTS)}")
+    # sampled placements: a pool of twice the demos wanted (failed slots are replaced by new ones)
+    n_init = task_meta(suite, task)["n_init_states"] if cfg.placements == "init-states" else 2 * cfg.n_demos
     mine = {(i, p): s for (t, i, p), s in done.items() if t == task}
     need = cfg.n_demos - sum(s["success"] for s in mine.values())
     if need <= 0:
@@ -220,13 +239,28 @@ def collect_demos(cfg: CollectConfig) -> list[Path]:
         t_start = time.perf_counter()
         while True:  # one round per pass; stops when every task has n_demos or used its passes
             done = _done_shards(cfg.out, suite)
+            standard = cfg.placements == "init-states"
+            other = [k for k, v in done.items() if (v.get("placement_seed") is None) != standard]
+            if other:
+                raise ValueError(
+                    f"{_shard_dir(cfg.out, suite)} holds demos of the other placement mode than {cfg.placements!r}: "
+                    "collect into another --out"
+                )
             jobs = []
             for t in tasks:
                 todo = _plan_attempts(cfg, suite, t, done)
                 # chunks of <= 10 attempts (one env build each): results land often, every worker has work
                 size = min(10, max(1, -(-len(todo) // max(1, cfg.workers))))
                 for k in range(0, len(todo), size):
-                    jobs.append({"suite": suite, "task_id": t, "out": str(cfg.out), "attempts": todo[k : k + size]})
+                    jobs.append(
+                        {
+                            "suite": suite,
+                            "task_id": t,
+                            "out": str(cfg.out),
+                            "attempts": todo[k : k + size],
+                            "placements": cfg.placements,
+                        }
+                    )
             total = sum(len(j["attempts"]) for j in jobs)
             if total == 0:
                 break
@@ -278,6 +312,7 @@ def build_suite_file(cfg: CollectConfig, suite: str, tasks: list[int]) -> Path:
         data.attrs["suite"] = get_suite(suite).name
         data.attrs["libero_name"] = get_suite(suite).libero_name
         data.attrs["env_args"] = json.dumps({"suite": suite, "obs_mode": "state", "action_chunk": None})
+        data.attrs["placements"] = cfg.placements
         data.attrs["total"] = total
         data.attrs["n_demos"] = len(keep)
         data.attrs["per_task"] = json.dumps(stats)

@@ -19,7 +19,7 @@ from b2ff_gym.failures import FAILURE_BINS, FAILURE_TYPES, OBJECT_TYPES, Failure
 from b2ff_gym.suites import NUM_SETTLE_STEPS, SETTLE_ACTION, get_suite, num_tasks, suite_max_counts, task_meta
 
 OBS_MODES = ("rgb+state", "state", "rgb")
-RESET_KEYS = ("task_id", "init_state_id", "failure", "instance")
+RESET_KEYS = ("task_id", "init_state_id", "placement_seed", "failure", "instance")
 STATE_DIM = 16  # eef pos (3), eef quat xyzw (4), gripper qpos (2), joint pos (7)
 POSE_DIM = 7  # object pos (3) + quat xyzw (4)
 
@@ -153,6 +153,21 @@ class B2FFLiberoEnv(gym.Env):
         self._object_mask = np.arange(self.n_object_slots) < len(self._meta["objects"])
         self._articulation_mask = np.arange(self.n_joint_slots) < len(self._meta["articulation_joints"])
 
+    def _sampled_init_state(self, seed: int) -> np.ndarray:
+        """A fresh init state from LIBERO's own placement samplers (how its 50 init states were made),
+        seeded: objects placed in their BDDL regions, the robot at its reset pose. Training data drawn
+        this way keeps the 50 standard init states held out for evaluation."""
+        e = self._raw.env
+        snapshot.restore(self._raw, self._base_snap)
+        state = np.random.get_state()  # LIBERO's samplers draw from numpy's global generator
+        np.random.seed(seed)
+        try:
+            e._reset_internal()
+        finally:
+            np.random.set_state(state)
+        e.sim.forward()
+        return e.sim.get_state().flatten()
+
     @property
     def raw_env(self) -> Any:
         """The underlying LIBERO ``ControlEnv`` (privileged access for experts and tests)."""
@@ -200,6 +215,7 @@ class B2FFLiberoEnv(gym.Env):
             "instruction": self._instruction,
             "task_id": self._task_id,
             "init_state_id": ep["init_state_id"],
+            "placement_seed": ep["placement_seed"],
             "is_success": ep["success"],
             "sim_steps": sim_steps,
             "episode_sim_steps": ep["t"],
@@ -221,7 +237,7 @@ class B2FFLiberoEnv(gym.Env):
             raise ValueError(f"unknown reset option(s) {unknown}; allowed: {', '.join(RESET_KEYS)}")
         if "instance" in options:
             inst = options.pop("instance")
-            clash = sorted(set(options) & {"task_id", "init_state_id", "failure"})
+            clash = sorted(set(options) & {"task_id", "init_state_id", "placement_seed", "failure"})
             if clash:
                 raise ValueError(f"reset options {clash} cannot be combined with 'instance'")
             options.update(self._instance_options(inst))
@@ -237,7 +253,14 @@ class B2FFLiberoEnv(gym.Env):
                 raise ValueError(f"task_id {task_id} differs from the env's fixed task_id {self.fixed_task_id}")
         n_init = task_meta(self.suite.name, task_id)["n_init_states"]
         init_id = options.get("init_state_id")
-        if init_id is None:
+        placement_seed = options.get("placement_seed")
+        if placement_seed is not None:
+            if init_id is not None:
+                raise ValueError("reset options init_state_id and placement_seed exclude each other")
+            bad = isinstance(placement_seed, bool) or not isinstance(placement_seed, (int, np.integer))
+            if bad or placement_seed < 0:
+                raise ValueError(f"placement_seed {placement_seed!r} must be an int >= 0")
+        elif init_id is None:
             init_id = int(u_init * n_init)
         elif isinstance(init_id, bool) or not isinstance(init_id, (int, np.integer)) or not 0 <= init_id < n_init:
             raise ValueError(f"init_state_id {init_id!r} is not one of 0..{n_init - 1}")
@@ -275,10 +298,15 @@ class B2FFLiberoEnv(gym.Env):
                     self._check_object_choice(task_id, spec.object)
 
         self._load_task(int(task_id))
+        if placement_seed is not None:
+            init_state = self._sampled_init_state(int(placement_seed))
+        else:
+            init_state = _libero.init_states(self.suite.libero_name, task_id)[init_id]
         snapshot.restore(self._raw, self._base_snap)
-        self._raw.set_init_state(_libero.init_states(self.suite.libero_name, task_id)[init_id])
+        self._raw.set_init_state(init_state)
         self._episode = {
-            "init_state_id": int(init_id),
+            "init_state_id": None if init_id is None else int(init_id),
+            "placement_seed": None if placement_seed is None else int(placement_seed),
             "t": 0,
             "success": False,
             "done": False,

@@ -71,7 +71,7 @@ def main(args: Args) -> None:
             name = get_suite(s).name
             for p in sorted((args.from_demos / "shards" / name).glob("*.json")):
                 r = json.loads(p.read_text())
-                if r["attempt"] == 0 and r["noise_std"] == 0.0:
+                if r["attempt"] == 0 and r["noise_std"] == 0.0 and r.get("placement_seed") is None:
                     done[(name, r["task_id"], r["init_state_id"])] = {**r, "phase": "", "source": str(p)}
         if not done:
             raise SystemExit(f"no clean pass-0 sidecars under {args.from_demos}/shards/<suite>/")

@@ -115,3 +115,30 @@ def test_killed_collection_resumes_to_the_same_demos(collected, tmp_path):
     for k in a:
         for name in ("actions", "executed_actions", "states", "obs/state", "obs/object_state"):
             np.testing.assert_array_equal(a[k][name], b[k][name])
+
+
+def test_sampled_placements_keep_the_standard_init_states_held_out(tmp_path, cached_env):
+    """``placements="sampled"``: demos start from fresh seeded LIBERO placements (not one of the 50
+    standard init states), reproducibly; the two modes never mix in one output dir."""
+    from b2ff_gym.demos import PLACEMENT_SEED_BASE
+
+    env = cached_env(f"B2FFLibero-{TASK[0]}-v0", obs_mode="state", task_id=TASK[1])
+    a, info = env.reset(seed=0, options={"placement_seed": 7})
+    b, _ = env.reset(seed=0, options={"placement_seed": 7})
+    c, _ = env.reset(seed=0, options={"placement_seed": 8})
+    s, _ = env.reset(seed=0, options={"init_state_id": 7})
+    assert info["placement_seed"] == 7 and info["init_state_id"] is None
+    np.testing.assert_array_equal(a["object_state"], b["object_state"])
+    assert not np.allclose(a["object_state"], c["object_state"])
+    assert not np.allclose(a["object_state"], s["object_state"])
+    with pytest.raises(ValueError, match="exclude each other"):
+        env.reset(options={"placement_seed": 1, "init_state_id": 1})
+    with pytest.raises(ValueError, match="placement_seed -1"):
+        env.reset(options={"placement_seed": -1})
+    one = dict(suites=(TASK[0],), tasks=(TASK[1],), n_demos=1, workers=1, out=tmp_path)
+    collect_demos(CollectConfig(**one, placements="sampled"))
+    d = load_demos(tmp_path / f"{TASK[0]}.hdf5")
+    (only,) = d.values()
+    assert only["attrs"]["placement_seed"] == PLACEMENT_SEED_BASE
+    with pytest.raises(ValueError, match="other placement mode"):
+        collect_demos(CollectConfig(**one))
