@@ -72,3 +72,39 @@ def fake_obs(k: int) -> dict:
     s = np.zeros(16, np.float32)
     s[:4] = [0.1 * k, -0.2, 0.3 + 0.05 * k, 0.0]
     return {"state": s}
+
+
+class FakeInjectEnv:
+    """A tiny chunked "-Inject-" env: the state drifts by the actions; a failure is injected at sim step
+    ``inject_step`` (chunk length ``L``); success when the state's first coordinate exceeds ``goal``."""
+
+    def __init__(self, L: int = 5, inject_step: int = 12, goal: float = 1.0, horizon: int = 100):
+        self.L, self.inject_step, self.goal, self.horizon = L, inject_step, goal, horizon
+        self.unwrapped = self
+        self.action_chunk = L
+
+    def reset(self, seed=None, options=None):
+        self.t, self.s, self.injected = 0, np.zeros(16, np.float32), False
+        return {"state": self.s.copy()}, self._info()
+
+    def _info(self):
+        info = {"instruction": "fake", "episode_sim_steps": self.t, "failure": {"injected": self.injected}}
+        if self.injected:
+            info["recovery_entry"] = -(-self.inject_step // self.L)
+            info["failure"]["sim_step"] = self.inject_step
+        return info
+
+    def step(self, chunk):
+        for a in chunk:
+            self.s[:4] += 0.02 * a[:4]
+            self.t += 1
+            if self.t == self.inject_step:
+                self.injected = True
+                self.s[0] -= 0.3
+        done = bool(self.s[0] > self.goal)
+        return {"state": self.s.copy()}, float(done), done, (not done and self.t >= self.horizon), self._info()
+
+
+class ReturnsNaN(FakeForesightPolicy):
+    def act(self, obs, milestone):
+        return np.full((self.chunk_length, 7), np.nan, np.float32)

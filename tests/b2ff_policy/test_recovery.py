@@ -191,3 +191,24 @@ def test_bank_config_defaults_are_the_papers():
     assert BankConfig() == BankConfig(size=12, offsets=(-1, 0, 1, 2, 4))
     assert RecoveryConfig().window == 5 and RecoveryConfig().history == 4
     assert isinstance(Milestone(np.zeros(3, np.float32)).nbytes, int)
+
+
+def test_episode_runner_records_and_survives_a_bad_policy():
+    from fake_policies import FakeInjectEnv, ReturnsNaN
+
+    from b2ff_policy.evaluate import run_recovery_episode
+
+    inst = {
+        "id": "x-1",
+        "suite": "Object",
+        "task_id": 0,
+        "init_state_id": 0,
+        "failure": {"type": "gripper_xy", "bin": 0},
+    }
+    w = RecoveryWrapper(FakeForesightPolicy(noise=0.0), make_rule("fixed-near"), ControlledTrigger())
+    rec = run_recovery_episode(FakeInjectEnv(), w, inst)
+    assert rec["injected"] and rec["f"] == 3 and rec["chosen_offset"] == 1 and rec["error"] is None
+    assert rec["modes"].startswith("jjjaaaaa")
+    bad = RecoveryWrapper(ReturnsNaN(), make_rule("fixed-current"), ControlledTrigger())
+    rec = run_recovery_episode(FakeInjectEnv(), bad, inst)
+    assert rec["success"] is False and "invalid chunk" in rec["error"]
