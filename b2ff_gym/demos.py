@@ -154,7 +154,10 @@ def _collect_job(job: dict[str, Any]) -> list[dict[str, Any]]:
     for init_id, attempt, noise, seed in job["attempts"]:
         t0 = time.perf_counter()
         pseed = PLACEMENT_SEED_BASE + init_id if sampled else None
-        ep = collect_episode(env, task, init_id, noise_std=noise, seed=seed, placement_seed=pseed)
+        try:
+            ep = collect_episode(env, task, init_id, noise_std=noise, seed=seed, placement_seed=pseed)
+        except (ValueError, AssertionError) as err:  # the expert gave up (e.g. no free spot): a failed attempt
+            ep = {"success": False, "steps": 0, "instruction": task_meta(suite, task)["instruction"], "error": str(err)}
         key = demo_key(task, init_id, attempt)
         summary = {
             "suite": suite,
@@ -165,6 +168,7 @@ def _collect_job(job: dict[str, Any]) -> list[dict[str, Any]]:
             "seed": seed,
             "placement_seed": pseed,  # None: init_state_id is one of LIBERO's standard init states
             "success": ep["success"],
+            "error": ep.get("error"),
             "steps": ep["steps"],
             "seconds": round(time.perf_counter() - t0, 3),
             "instruction": ep["instruction"],
