@@ -1270,10 +1270,14 @@ def ray(scene: Scene, start: NDArray[np.float64], direction: NDArray[np.float64]
     return travelled
 
 
-def enclosed(scene: Scene, region: str, exclude: set[int]) -> bool:
-    """A roof over the region's site (a microwave): the object must go in from the side."""
+def enclosed(scene: Scene, region: str) -> bool:
+    """The region's own fixture has a roof over the region's site (a microwave): the object must go in
+    from the side. Other bodies do not count (an object already in a basket is no roof)."""
+    m = scene.model
+    owner = int(m.body_rootid[m.site_bodyid[m.site(region).id]])
+    own = {b for b in range(m.nbody) if int(m.body_rootid[b]) == owner}
     c = scene.site(region)
-    return scene.surface_z(c[:2], exclude) > c[2] + 0.02
+    return scene.surface_z(c[:2], set(range(m.nbody)) - own) > c[2] + 0.02
 
 
 class Insert(PickPlace):
@@ -1377,8 +1381,7 @@ def _make_in(expert: ScriptedExpert, goal: list[str]) -> Skill:
     s = expert.scene
     drawer = mujoco.mj_name2id(s.model, mujoco.mjtObj.mjOBJ_JOINT, goal[2].replace("_region", "_level")) >= 0
     if goal[2] in s.e.object_sites_dict and goal[1] in s.bodies and not drawer:  # a drawer is opened first
-        excl = set(int(b) for b in s.bodies[goal[1]]) | s.robot_bodies
-        if enclosed(s, goal[2], excl):
+        if enclosed(s, goal[2]):
             return Insert(expert, goal)
     return PickPlace(expert, goal)
 

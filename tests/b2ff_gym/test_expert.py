@@ -106,3 +106,22 @@ def test_roofed_region_gets_a_side_insertion(cached_env):
     ex3 = ScriptedExpert(env3)
     drawer_in = make_skill(ex3, ["in", "akita_black_bowl_1", "wooden_cabinet_1_top_region"])
     assert type(drawer_in) is PickPlace
+
+
+def test_an_object_already_in_a_basket_is_no_roof(cached_env):
+    """Only the region's own fixture can make it 'roofed': the second object of a two-object basket
+    task is placed top-down even though the first one already sits under the ray."""
+    from b2ff_gym.expert import PickPlace, enclosed
+
+    env = cached_env("B2FFLibero-Long-v0", obs_mode="state", task_id=0)
+    env.reset(seed=0, options={"init_state_id": 0})
+    ex = ScriptedExpert(env)
+    s = ex.scene
+    e = env.unwrapped.raw_env.env
+    site = s.site("basket_1_contain_region")
+    adr = e.sim.model.get_joint_qpos_addr(e.objects_dict["alphabet_soup_1"].joints[-1])
+    e.sim.data.qpos[adr[0] : adr[0] + 3] = [site[0], site[1], site[2] + 0.02]  # the soup in the basket
+    e.sim.forward()
+    assert s.surface_z(site[:2], s.robot_bodies) > site[2] + 0.02  # something is above the region now
+    assert not enclosed(s, "basket_1_contain_region")
+    assert type(make_skill(ex, ["in", "tomato_sauce_1", "basket_1_contain_region"])) is PickPlace
