@@ -32,6 +32,7 @@ class DemoArrays:
     end: NDArray[np.int64]  # (N,) one past the demo's last row
     instructions: dict[int, str]
     n_demos: int
+    placements: str = "init-states"  # how the demos' start states were drawn (collect-demos --placements)
 
     def sample(self, rng: np.random.Generator, batch: int, chunk: int, max_k: int) -> dict[str, NDArray[Any]]:
         """A batch of (x_t, x_{t+L}, goal x_{t+kL}, a_{t:t+L}, task)."""
@@ -59,6 +60,7 @@ def load_suite_demos(path: Path, spec: FeatureSpec, task_counts: dict[int, tuple
     instructions: dict[int, str] = {}
     row = 0
     with h5py.File(path, "r") as f:
+        placements = str(f["data"].attrs.get("placements", "init-states"))
         keys = sorted(f["data"].keys())
         for key in keys:
             g = f["data"][key]
@@ -83,4 +85,5 @@ def load_suite_demos(path: Path, spec: FeatureSpec, task_counts: dict[int, tuple
         end=np.concatenate(ends),
         instructions=instructions,
         n_demos=len(keys),
+        placements=placements,
     )

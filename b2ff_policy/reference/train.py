@@ -130,7 +130,7 @@ def train_policy(cfg: TrainConfig) -> Path:
         "task_counts": {str(t): list(c) for t, c in counts.items()},
         "instructions": instructions,
         "train": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(cfg).items()},
-        "data": {"demos": data.n_demos, "steps": int(len(data.x))},
+        "data": {"demos": data.n_demos, "steps": int(len(data.x)), "placements": data.placements},
         "final_losses": losses,
         "train_seconds": round(time.perf_counter() - t0, 1),
     }
