@@ -8,7 +8,6 @@ created by name (``make_rule("fixed-current")``); an unknown name raises with th
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from typing import Any, Protocol
 
 import numpy as np
@@ -16,6 +15,7 @@ from numpy.typing import NDArray
 
 from b2ff_policy.bank import Candidate
 from b2ff_policy.protocol import ForesightPolicy, Milestone, Observation
+from b2ff_policy.registry import create
 
 
 @dataclasses.dataclass
@@ -169,8 +169,4 @@ RULES: dict[str, Any] = {
 
 def make_rule(name: str, **kwargs: Any) -> SelectionRule:
     """A registered rule by name (``RULES``); unknown names raise with the closest match."""
-    if name not in RULES:
-        close = difflib.get_close_matches(name, list(RULES), n=1)
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
-        raise ValueError(f"unknown selection rule {name!r}{hint}; known: {', '.join(RULES)}")
-    return RULES[name](**kwargs)
+    return create("selection rule", RULES, name, **kwargs)

@@ -8,10 +8,10 @@ An online detector implements the same two methods.
 
 from __future__ import annotations
 
-import difflib
 from typing import Any, Protocol
 
 from b2ff_policy.protocol import Observation
+from b2ff_policy.registry import create
 
 
 class Trigger(Protocol):
@@ -64,8 +64,5 @@ TRIGGERS: dict[str, Any] = {"controlled": ControlledTrigger, "delayed": DelayedT
 
 
 def make_trigger(name: str, **kwargs: Any) -> Trigger:
-    if name not in TRIGGERS:
-        close = difflib.get_close_matches(name, list(TRIGGERS), n=1)
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
-        raise ValueError(f"unknown trigger {name!r}{hint}; known: {', '.join(TRIGGERS)}")
-    return TRIGGERS[name](**kwargs)
+    """A registered trigger by name (``TRIGGERS``); unknown names raise with the closest match."""
+    return create("trigger", TRIGGERS, name, **kwargs)
