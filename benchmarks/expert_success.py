@@ -11,13 +11,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import multiprocessing as mp
-import os
 import time
 from pathlib import Path
 
 import tyro
-from tqdm import tqdm
+from _resumable import load_done, run_jobs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +59,10 @@ def _run_task(job: tuple[str, int, list[int]]) -> list[dict]:
     return rows
 
 
+def _key(r: dict) -> tuple:
+    return (r["suite"], r["task_id"], r["init_state_id"])
+
+
 def main(args: Args) -> None:
     from b2ff_gym.suites import get_suite, num_tasks, task_meta
 
@@ -77,10 +79,7 @@ def main(args: Args) -> None:
             raise SystemExit(f"no clean pass-0 sidecars under {args.from_demos}/shards/<suite>/")
         _table(args, done)
         return
-    if args.out.exists():
-        for line in args.out.read_text().splitlines():
-            r = json.loads(line)
-            done[(r["suite"], r["task_id"], r["init_state_id"])] = r
+    done = load_done(args.out, _key)
     jobs = []
     for s in args.suites:
         name = get_suite(s).name
@@ -90,16 +89,7 @@ def main(args: Args) -> None:
             # chunks of 10 episodes: results land often (resumable) and both workers stay busy
             jobs += [(name, t, todo[k : k + 10]) for k in range(0, len(todo), 10)]
     total = sum(len(j[2]) for j in jobs)
-    with open(args.out, "a") as f, mp.get_context("spawn").Pool(args.workers) as pool:
-        bar = tqdm(total=total, desc="expert episodes", unit="ep")
-        for rows in pool.imap_unordered(_run_task, jobs):
-            for r in rows:
-                f.write(json.dumps(r) + "\n")
-                done[(r["suite"], r["task_id"], r["init_state_id"])] = r
-            f.flush()
-            os.fsync(f.fileno())
-            bar.update(len(rows))
-        bar.close()
+    run_jobs(args.out, _run_task, jobs, total, workers=args.workers, desc="expert episodes", key=_key, done=done)
     _table(args, done)
 
 

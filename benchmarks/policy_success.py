@@ -11,14 +11,11 @@ the per-task table with per-suite means is printed and written as markdown.
 from __future__ import annotations
 
 import dataclasses
-import json
-import multiprocessing as mp
-import os
 import time
 from pathlib import Path
 
 import tyro
-from tqdm import tqdm
+from _resumable import load_done, run_jobs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,15 +60,14 @@ def _run_task(job: tuple[str, str, int, list[int]]) -> list[dict]:
     return rows
 
 
+def _key(r: dict) -> tuple:
+    return (r["checkpoint"], r["suite"], r["task_id"], r["init_state_id"])
+
+
 def main(args: Args) -> None:
     from b2ff_gym.suites import get_suite, num_tasks, task_meta
 
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    done = {}
-    if args.out.exists():
-        for line in args.out.read_text().splitlines():
-            r = json.loads(line)
-            done[(r["checkpoint"], r["suite"], r["task_id"], r["init_state_id"])] = r
+    done = load_done(args.out, _key)
     jobs = []
     for s in args.suites:
         name = get_suite(s).name
@@ -83,17 +79,7 @@ def main(args: Args) -> None:
             todo = [i for i in range(n) if (ckpt, name, t, i) not in done]
             jobs += [(ckpt, name, t, todo[k : k + 10]) for k in range(0, len(todo), 10)]
     total = sum(len(j[3]) for j in jobs)
-    if total:
-        with open(args.out, "a") as f, mp.get_context("spawn").Pool(args.workers) as pool:
-            bar = tqdm(total=total, desc="policy episodes", unit="ep")
-            for rows in pool.imap_unordered(_run_task, jobs):
-                for r in rows:
-                    f.write(json.dumps(r) + "\n")
-                    done[(r["checkpoint"], r["suite"], r["task_id"], r["init_state_id"])] = r
-                f.flush()
-                os.fsync(f.fileno())
-                bar.update(len(rows))
-            bar.close()
+    run_jobs(args.out, _run_task, jobs, total, workers=args.workers, desc="policy episodes", key=_key, done=done)
     lines = ["| suite | task | instruction | success | episodes | mean steps |", "|---|---|---|---|---|---|"]
     means = []
     for s in args.suites:

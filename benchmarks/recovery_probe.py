@@ -11,14 +11,11 @@ instance, seed)); prints success per (checkpoint, rule) and failure type.
 from __future__ import annotations
 
 import dataclasses
-import json
-import multiprocessing as mp
-import os
 from collections import defaultdict
 from pathlib import Path
 
 import tyro
-from tqdm import tqdm
+from _resumable import load_done, run_jobs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,33 +52,22 @@ def _run(job: tuple[str, str, str, list[dict], int]) -> list[dict]:
     return rows
 
 
+def _key(r: dict) -> tuple:
+    return (r["checkpoint"], r["rule"], r["instance"], r["seed"])
+
+
 def main(args: Args) -> None:
     from b2ff_gym.instances import load_instances
 
     insts = [i for i in load_instances(args.suite, args.split) if i.get("recoverable", True)][: args.n]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    done = {}
-    if args.out.exists():
-        for line in args.out.read_text().splitlines():
-            r = json.loads(line)
-            done[(r["checkpoint"], r["rule"], r["instance"], r["seed"])] = r
+    done = load_done(args.out, _key)
     jobs = []
     for ck in args.checkpoints:
         for rule in args.rules:
             todo = [i for i in insts if (str(ck), rule, i["id"], args.seed) not in done]
             jobs += [(str(ck), rule, args.suite, todo[k : k + 5], args.seed) for k in range(0, len(todo), 5)]
     total = sum(len(j[3]) for j in jobs)
-    if total:
-        with open(args.out, "a") as f, mp.get_context("spawn").Pool(args.workers) as pool:
-            bar = tqdm(total=total, desc="recovery episodes", unit="ep")
-            for rows in pool.imap_unordered(_run, jobs):
-                for r in rows:
-                    f.write(json.dumps(r) + "\n")
-                    done[(r["checkpoint"], r["rule"], r["instance"], r["seed"])] = r
-                f.flush()
-                os.fsync(f.fileno())
-                bar.update(len(rows))
-            bar.close()
+    run_jobs(args.out, _run, jobs, total, workers=args.workers, desc="recovery episodes", key=_key, done=done)
     ids = {i["id"] for i in insts}
     table: dict[tuple[str, str], dict[str, list[bool]]] = defaultdict(lambda: defaultdict(list))
     for (ck, rule, iid, seed), r in done.items():
