@@ -9,17 +9,23 @@ from __future__ import annotations
 import tyro
 
 from b2ff_gym.cli import COMMANDS, dispatch
+from b2ff_policy.display import ShowBankConfig
 from b2ff_policy.reference.train import TrainConfig
 
 
 def main() -> None:
-    cmd = tyro.extras.subcommand_cli_from_dict({**COMMANDS, "train-policy": TrainConfig}, prog="b2ff")
+    commands = {**COMMANDS, "train-policy": TrainConfig, "show-bank": ShowBankConfig}
+    cmd = tyro.extras.subcommand_cli_from_dict(commands, prog="b2ff")
     if dispatch(cmd):
         return
     if isinstance(cmd, TrainConfig):
         from b2ff_policy.reference.train import train_policy
 
         train_policy(cmd)
+    elif isinstance(cmd, ShowBankConfig):
+        from b2ff_policy.display import show_bank
+
+        show_bank(cmd)
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ class Args:
     checkpoints: tuple[Path, ...] = (Path("b2ff_policy/checkpoints/Object"),)  # ReferencePolicy dirs
     rules: tuple[str, ...] = ("no-fix", "fixed-current", "replan")  # registered rule names
     split: str = "train"  # instances used to choose (train), never test
-    n: int = 30  # first n instances of the split
+    n: int = 30  # instances of the split, balanced over failure types (the first of each type, interleaved)
     seed: int = 0
     workers: int = 2
     out: Path = Path("runs/bench/recovery_probe.jsonl")
@@ -52,6 +52,22 @@ def _run(job: tuple[str, str, str, list[dict], int]) -> list[dict]:
     return rows
 
 
+def balanced(insts: list[dict], n: int) -> list[dict]:
+    """The first ``n`` recoverable instances taken round-robin over failure types (split files are
+    ordered by type, so a plain prefix would hold one type only)."""
+    by_type: dict[str, list[dict]] = defaultdict(list)
+    for i in insts:
+        if i.get("recoverable", True):
+            by_type[i["failure"]["type"]].append(i)
+    out: list[dict] = []
+    queues = [by_type[t] for t in sorted(by_type)]
+    while len(out) < n and any(queues):
+        for q in queues:
+            if q and len(out) < n:
+                out.append(q.pop(0))
+    return out
+
+
 def _key(r: dict) -> tuple:
     return (r["checkpoint"], r["rule"], r["instance"], r["seed"])
 
@@ -59,7 +75,7 @@ def _key(r: dict) -> tuple:
 def main(args: Args) -> None:
     from b2ff_gym.instances import load_instances
 
-    insts = [i for i in load_instances(args.suite, args.split) if i.get("recoverable", True)][: args.n]
+    insts = balanced(load_instances(args.suite, args.split), args.n)
     done = load_done(args.out, _key)
     jobs = []
     for ck in args.checkpoints:

@@ -21,6 +21,8 @@ from numpy.typing import NDArray
 
 ROBOT_DIM = 11
 SLOT_DIM = 12
+# what the action head sees of (x, v - x) (issue 4: the representation is measured, not assumed)
+ACTION_FEATURES = ("both", "absolute", "relative")
 
 
 def quat_xyzw_to_rot6(q: NDArray[np.floating]) -> NDArray[np.float32]:
@@ -31,6 +33,21 @@ def quat_xyzw_to_rot6(q: NDArray[np.floating]) -> NDArray[np.float32]:
     c0 = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + z * w), 2 * (x * z - y * w)], -1)
     c1 = np.stack([2 * (x * y - z * w), 1 - 2 * (x * x + z * z), 2 * (y * z + x * w)], -1)
     return np.concatenate([c0, c1], -1).astype(np.float32)
+
+
+def rot6_to_quat_xyzw(r6: NDArray[np.floating]) -> NDArray[np.float64]:
+    """(6,) two rotation columns (possibly predicted, not orthonormal) -> (4,) unit xyzw quaternion
+    (Gram-Schmidt, then the third column as their cross product)."""
+    import mujoco
+
+    c0, c1 = np.asarray(r6[:3], np.float64), np.asarray(r6[3:6], np.float64)
+    c0 = c0 / max(np.linalg.norm(c0), 1e-9)
+    c1 = c1 - c0 * (c0 @ c1)
+    c1 = c1 / max(np.linalg.norm(c1), 1e-9)
+    mat = np.stack([c0, c1, np.cross(c0, c1)], 1)
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, mat.reshape(-1))
+    return np.array([q[1], q[2], q[3], q[0]])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,3 +90,41 @@ class FeatureSpec:
         j0 = ROBOT_DIM + SLOT_DIM * self.n_slots
         out[:, j0 : j0 + n_joints] = obj[:, 7 * n_objects : 7 * n_objects + n_joints]
         return out
+
+    def to_pose(
+        self, f: NDArray[np.floating], n_objects: int, n_joints: int, arm_joints: NDArray[np.floating]
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """(F,) features -> (16,) ``state`` and (7 * n_objects + n_joints,) ``object_state`` (the env's
+        layouts, for ``B2FFLiberoEnv.render_state``). Features hold no arm joints: ``arm_joints`` (7,)
+        fills them (an IK seed)."""
+        f = np.asarray(f, np.float64)
+        state = np.concatenate([f[0:3], rot6_to_quat_xyzw(f[3:9]), f[9:11], np.asarray(arm_joints, np.float64)])
+        obj = []
+        for k in range(n_objects):
+            b = ROBOT_DIM + SLOT_DIM * k
+            obj += [f[b : b + 3], rot6_to_quat_xyzw(f[b + 6 : b + 12])]
+        j0 = ROBOT_DIM + SLOT_DIM * self.n_slots
+        obj.append(f[j0 : j0 + n_joints])
+        return state.astype(np.float32), np.concatenate(obj).astype(np.float32)
+
+
+def action_feature_mask(dim: int, n_slots: int, mode: str) -> NDArray[np.float32]:
+    """(dim,) 0/1 mask of the features the action head reads, for one ``ACTION_FEATURES`` mode.
+
+    both       everything
+    absolute   drops the eef-relative object positions (world-frame poses only)
+    relative   drops the world-frame eef and object positions (object-centric: object - eef offsets,
+               rotations, gripper and articulation joints stay)
+    """
+    if mode not in ACTION_FEATURES:
+        raise ValueError(f"action_features {mode!r} is not one of {', '.join(ACTION_FEATURES)}")
+    m = np.ones(dim, np.float32)
+    if mode == "relative":
+        m[0:3] = 0
+    for k in range(n_slots):
+        b = ROBOT_DIM + SLOT_DIM * k
+        if mode == "absolute":
+            m[b + 3 : b + 6] = 0
+        elif mode == "relative":
+            m[b : b + 3] = 0
+    return m

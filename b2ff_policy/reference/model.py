@@ -1,7 +1,8 @@
 """The reference policy's networks (torch): a foresight head and a subgoal-conditioned action head.
 
     foresight   x_t, task          -> x_{t+L}            (residual: predicts the normalised change)
-    action      x_t, v - x_t, task -> a_{t:t+L}  (L, 7)  (v: the subgoal, a milestone payload)
+    action      x_t, v - x_t, task -> a_{t:t+L}  (L, 7)  (v: the subgoal, a milestone payload;
+                                                     ``action_features`` masks what it reads)
 
 Inputs are normalised with statistics stored in the checkpoint; the instruction enters as a learned
 per-task embedding (the suites' instructions are a closed set of 10; a sentence encoder would need
@@ -15,6 +16,8 @@ import dataclasses
 import torch
 from torch import nn
 
+from b2ff_policy.reference.features import action_feature_mask
+
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
@@ -27,6 +30,8 @@ class ModelConfig:
     depth: int = 3  # hidden layers per head
     task_dim: int = 32  # task embedding size
     dropout: float = 0.0  # on hidden layers
+    n_slots: int = 0  # object slots of the feature layout (for the action-feature mask)
+    action_features: str = "both"  # features.ACTION_FEATURES: what the action head reads of (x, v - x)
 
 
 def mlp(inp: int, out: int, hidden: int, depth: int, dropout: float) -> nn.Sequential:
@@ -55,6 +60,9 @@ class ForesightNet(nn.Module):
         self.register_buffer("mu", torch.zeros(f))
         self.register_buffer("sd", torch.ones(f))
         self.register_buffer("dsd", torch.ones(f))
+        # derived from the config, so not stored with the weights
+        mask = torch.from_numpy(action_feature_mask(f, cfg.n_slots, cfg.action_features))
+        self.register_buffer("amask", mask, persistent=False)
 
     def norm(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.mu) / self.sd
@@ -67,5 +75,5 @@ class ForesightNet(nn.Module):
     def actions(self, x: torch.Tensor, v: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         """(B, F) features, (B, F) subgoal features -> (B, L, 7) actions (linear: the policy clips them
         to [-1, 1]; the expert's labels sit on those bounds often, which a tanh could never reach)."""
-        h = torch.cat([self.norm(x), (v - x) / self.sd, self.task(task)], -1)
+        h = torch.cat([self.norm(x) * self.amask, (v - x) / self.sd * self.amask, self.task(task)], -1)
         return self.action(h).view(-1, self.cfg.chunk_length, 7)

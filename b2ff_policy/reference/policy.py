@@ -19,6 +19,23 @@ from numpy.typing import NDArray
 from b2ff_policy.protocol import ActionChunk, Milestone
 from b2ff_policy.reference.features import FeatureSpec
 
+CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"  # shipped: checkpoints/<suite>/
+
+
+def shipped_checkpoint(suite: str) -> Path:
+    """The committed checkpoint dir of a suite (``Object``/``libero_object``...); a clear error if none."""
+    from b2ff_gym.suites import get_suite
+
+    name = get_suite(suite).name
+    path = CHECKPOINTS / name
+    if not (path / "config.json").exists():
+        have = sorted(p.name for p in CHECKPOINTS.iterdir() if (p / "config.json").exists())
+        raise FileNotFoundError(
+            f"no shipped reference-policy checkpoint for {name} (shipped: {', '.join(have) or 'none'}); "
+            f"train one with `b2ff train-policy --suite {name}` and pass its directory"
+        )
+    return path
+
 
 class ReferencePolicy:
     """Load with ``ReferencePolicy.load(checkpoint_dir)``; then ``reset(instruction)`` per episode."""
@@ -101,6 +118,15 @@ class ReferencePolicy:
         """Normalised features: the same space for observations and milestones."""
         f = np.asarray(x.payload, np.float32) if isinstance(x, Milestone) else self.features(x)
         return ((f - self._mu) / self._sd).astype(np.float32)
+
+    # ------------------------------------------------------------------ display
+    def render_milestone(self, env: Any, milestone: Milestone, like: dict[str, NDArray[Any]]) -> dict[str, Any]:
+        """Images of a milestone: its predicted eef pose, gripper, object poses and articulation joints
+        written into ``env``'s sim (``B2FFLiberoEnv.render_state``; the arm reaches the eef pose by IK
+        from the joints of observation ``like``). For display only (the bank filmstrip)."""
+        n_obj, n_j = self.task_counts[self._task()]
+        state, obj = self.spec.to_pose(milestone.payload, n_obj, n_j, np.asarray(like["state"])[9:16])
+        return env.render_state(state, obj)
 
     # ------------------------------------------------------------------ internals
     def _task(self) -> int:

@@ -34,6 +34,7 @@ class TrainConfig:
     lr: float = 1e-3  # AdamW peak learning rate (cosine decay to 0)
     weight_decay: float = 1e-4
     hindsight_k: int = 1  # action-head goals x_{t+kL}, k uniform in 1..K (1: the next chunk only)
+    action_features: str = "both"  # both | absolute | relative: what the action head reads (features.py)
     hidden: int = 256  # MLP width
     depth: int = 3  # hidden layers per head
     chunk_length: int = 10  # L
@@ -43,6 +44,12 @@ class TrainConfig:
     def resolved(self) -> TrainConfig:
         if self.preset not in PRESETS:
             raise ValueError(f"preset {self.preset!r} is not one of {', '.join(PRESETS)}")
+        from b2ff_policy.reference.features import ACTION_FEATURES
+
+        if self.action_features not in ACTION_FEATURES:
+            raise ValueError(f"action_features {self.action_features!r} is not one of {', '.join(ACTION_FEATURES)}")
+        if self.hindsight_k < 1:
+            raise ValueError(f"hindsight_k must be >= 1, not {self.hindsight_k}")
         cfg = self
         if self.preset == "debug":
             cfg = dataclasses.replace(cfg, steps=2, batch=32, hidden=32, depth=1)
@@ -92,6 +99,8 @@ def train_policy(cfg: TrainConfig) -> Path:
         chunk_length=cfg.chunk_length,
         hidden=cfg.hidden,
         depth=cfg.depth,
+        n_slots=spec.n_slots,
+        action_features=cfg.action_features,
     )
     net = ForesightNet(mcfg)
     # normalisation from the data (a constant feature keeps sd 1)

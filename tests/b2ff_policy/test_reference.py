@@ -108,3 +108,53 @@ def test_unknown_instruction_names_the_closest(tmp_path):
 def test_missing_demo_file_says_how_to_make_it(tmp_path):
     with pytest.raises(FileNotFoundError, match="b2ff collect-demos"):
         train_policy(TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "c"))
+
+
+def test_features_to_pose_inverts_features():
+    from scipy.spatial.transform import Rotation
+
+    spec = FeatureSpec(n_slots=3, n_joints=2)
+    rng = np.random.default_rng(1)
+    state = np.zeros(16, np.float32)
+    state[:3], state[3:7], state[7:9] = [0.1, -0.2, 1.1], Rotation.random(random_state=2).as_quat(), [0.03, -0.03]
+    state[9:16] = rng.normal(size=7)
+    obj = np.concatenate([[0.4, 0.1, 0.9], Rotation.random(random_state=3).as_quat(), [0.25]]).astype(np.float32)
+    s2, o2 = spec.to_pose(spec(state, obj, 1, 1)[0], 1, 1, state[9:16])
+    np.testing.assert_allclose(s2[[0, 1, 2, 7, 8]], state[[0, 1, 2, 7, 8]], atol=1e-6)
+    np.testing.assert_allclose(s2[9:], state[9:], atol=1e-6)
+    np.testing.assert_allclose(o2[:3], obj[:3], atol=1e-6)
+    np.testing.assert_allclose(o2[7], obj[7], atol=1e-6)
+    for q, q2 in ((state[3:7], s2[3:7]), (obj[3:7], o2[3:7])):  # same rotation (q and -q are one)
+        assert abs(float(np.dot(q, q2))) == pytest.approx(1.0, abs=1e-5)
+
+
+def test_relative_action_features_ignore_a_common_translation():
+    import torch
+
+    from b2ff_policy.reference.features import action_feature_mask
+    from b2ff_policy.reference.model import ForesightNet, ModelConfig
+
+    spec = FeatureSpec(n_slots=2, n_joints=1)
+    m = action_feature_mask(spec.dim, 2, "relative")
+    assert not m[0:3].any() and not m[11:14].any() and m[14:17].all() and not m[23:26].any()
+    assert not action_feature_mask(spec.dim, 2, "absolute")[14:17].any()
+    assert action_feature_mask(spec.dim, 2, "both").all()
+    with pytest.raises(ValueError, match="one of both"):
+        action_feature_mask(spec.dim, 2, "polar")
+    state = np.zeros(16, np.float32)
+    state[:3], state[6] = [0.1, 0.0, 1.0], 1.0
+    obj = np.array([0.3, 0.1, 0.9, 0, 0, 0, 1, 0.5, 0.2, 0.9, 0, 0, 0, 1, 0.1], np.float32)
+    shift = np.array([0.07, -0.05, 0.02], np.float32)
+    s2, o2 = state.copy(), obj.copy()
+    s2[:3] += shift
+    o2[0:3] += shift
+    o2[7:10] += shift
+    x1, x2 = spec(state, obj, 2, 1), spec(s2, o2, 2, 1)
+    task = torch.tensor([0])
+    for mode, same in (("relative", True), ("both", False), ("absolute", False)):
+        torch.manual_seed(0)
+        net = ForesightNet(ModelConfig(feature_dim=spec.dim, n_slots=2, action_features=mode, hidden=16, depth=1))
+        with torch.no_grad():
+            a1 = net.actions(torch.from_numpy(x1), torch.from_numpy(x1 + 0.01), task)
+            a2 = net.actions(torch.from_numpy(x2), torch.from_numpy(x2 + 0.01), task)
+        assert torch.allclose(a1, a2, atol=1e-6) == same, mode

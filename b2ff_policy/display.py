@@ -1,0 +1,156 @@
+"""Display of familiar-future banks: filmstrip PNGs like the paper's qualitative figures.
+
+    b2ff show-bank --suite Object --task 0 --init-state 0          # runs/show/Object_t0_i0_bank.png
+
+A milestone shows its own ``images`` when the policy made some (an image-foresight VLA); otherwise the
+policy renders it with ``render_milestone(env, milestone, like_obs)`` (the reference policy writes its
+predicted poses into the env's sim). Row 1 is the imagined bank v_1..v_M; row 2, if given, is what the
+nominal policy actually reached at the same chunk indices. Display only: nothing here feeds a decision.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from b2ff_policy.bank import FamiliarFutureBank
+from b2ff_policy.protocol import ForesightPolicy, Milestone, Observation
+
+CAMERA = "agentview_image"
+
+
+def milestone_image(
+    policy: ForesightPolicy, env: Any, milestone: Milestone, like: Observation, camera: str = CAMERA
+) -> NDArray[np.uint8]:
+    """One camera image of a milestone (its own images first, else ``policy.render_milestone``)."""
+    if milestone.images and camera in milestone.images:
+        return np.asarray(milestone.images[camera], np.uint8)
+    render = getattr(policy, "render_milestone", None)
+    if render is None:
+        raise TypeError(
+            f"{type(policy).__name__} milestones carry no {camera!r} image and the policy has no "
+            "render_milestone(env, milestone, like_obs): nothing to display"
+        )
+    return np.asarray(render(env, milestone, like)[camera], np.uint8)
+
+
+def save_filmstrip(
+    rows: list[list[NDArray[np.uint8]]],
+    path: str | Path,
+    *,
+    col_labels: list[str],
+    row_labels: list[str],
+    title: str = "",
+) -> Path:
+    """Grid of images (rows of equal length) with labels -> PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n_rows, n_cols = len(rows), max(len(r) for r in rows)
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(1.3 * n_cols, 1.45 * n_rows + 0.4), squeeze=False)
+    for r, row in enumerate(rows):
+        for c in range(n_cols):
+            ax = axes[r][c]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if c < len(row):
+                ax.imshow(row[c])
+            else:
+                ax.axis("off")
+            if r == 0 and c < len(col_labels):
+                ax.set_title(col_labels[c], fontsize=7)
+            if c == 0:
+                ax.set_ylabel(row_labels[r], fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return path
+
+
+def bank_filmstrip(
+    policy: ForesightPolicy,
+    env: Any,
+    bank: FamiliarFutureBank,
+    obs0: Observation,
+    path: str | Path,
+    *,
+    real: list[NDArray[np.uint8]] | None = None,
+    title: str = "",
+    camera: str = CAMERA,
+) -> Path:
+    """PNG of o_0 and the imagined v_1..v_M (and, if ``real`` is given, the frames actually reached
+    after 0..M chunks, ``real[0]`` being o_0)."""
+    first = np.asarray(obs0[camera], np.uint8) if camera in obs0 else milestone_image(policy, env, bank.origin, obs0)
+    imagined = [first] + [milestone_image(policy, env, bank[m], obs0, camera) for m in range(1, len(bank) + 1)]
+    rows, labels = [imagined], ["imagined"]
+    if real is not None:
+        rows.append(list(real))
+        labels.append("executed")
+    cols = ["o_0"] + [f"v_{m}" for m in range(1, len(bank) + 1)]
+    return save_filmstrip(rows, path, col_labels=cols, row_labels=labels, title=title)
+
+
+@dataclasses.dataclass(frozen=True)
+class ShowBankConfig:
+    """Imagine a familiar-future bank from an init state and save it as a filmstrip PNG."""
+
+    suite: str = "Object"
+    task: int = 0
+    init_state: int = 0  # standard LIBERO init state id
+    checkpoint: Path | None = None  # reference-policy dir (default: the shipped one of the suite)
+    size: int = 12  # M: milestones
+    executed: bool = True  # add a second row: the nominal policy's real frames at the same chunk indices
+    camera_size: int = 128
+    out: Path | None = None  # PNG (default: runs/show/<suite>_t<task>_i<init>_bank.png)
+
+
+def show_bank(cfg: ShowBankConfig) -> Path:
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from b2ff_gym.env import B2FFLiberoEnv
+    from b2ff_gym.suites import get_suite
+    from b2ff_policy.reference.policy import ReferencePolicy, shipped_checkpoint
+
+    name = get_suite(cfg.suite).name
+    policy = ReferencePolicy.load(cfg.checkpoint or shipped_checkpoint(name))
+    env = B2FFLiberoEnv(
+        name,
+        obs_mode="rgb+state",
+        task_id=cfg.task,
+        action_chunk=policy.chunk_length,
+        camera_height=cfg.camera_size,
+        camera_width=cfg.camera_size,
+    )
+    try:
+        obs0, info = env.reset(options={"init_state_id": cfg.init_state})
+        policy.reset(info["instruction"])
+        bank = FamiliarFutureBank.build(policy, obs0, cfg.size)
+        real = None
+        if cfg.executed:
+            snap = env.snapshot()
+            real, obs = [np.asarray(obs0[CAMERA])], obs0
+            for _ in range(cfg.size):
+                _, chunk = policy.predict(obs)
+                obs, _, term, trunc, _ = env.step(chunk)
+                real.append(np.asarray(obs[CAMERA]))
+                if term or trunc:
+                    break
+            env.restore(snap)
+        out = cfg.out or Path("runs/show") / f"{name}_t{cfg.task}_i{cfg.init_state}_bank.png"
+        title = f"{name} task {cfg.task}, init {cfg.init_state}: {info['instruction']}"
+        path = bank_filmstrip(policy, env, bank, obs0, out, real=real, title=title)
+    finally:
+        env.close()
+    print(f"wrote {path}")
+    return path
