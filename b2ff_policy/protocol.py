@@ -62,6 +62,10 @@ class ForesightPolicy(Protocol):
     Attributes:
         chunk_length: L, env steps per action chunk (one decision point per chunk).
         feature_dim: D of ``encode``.
+
+    Optional: ``deterministic = True`` declares that no call changes the policy's later outputs (no
+    sampling state), so the harness may branch every rule from one shared nominal prefix
+    (``b2ff_policy.harness``); without it each rule runs its own episode.
     """
 
     chunk_length: int

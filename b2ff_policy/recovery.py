@@ -16,6 +16,7 @@ mode produced each chunk.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from typing import Any
@@ -111,6 +112,41 @@ class RecoveryWrapper:
             _, a = self.policy.predict(obs)
             self.record.modes.append("joint")
         return a
+
+    def would_trigger(self, obs: Observation, info: dict[str, Any] | None = None) -> bool:
+        """Whether ``step(obs, info)`` would enter recovery now (no state changes; triggers answer the
+        same when asked twice at one decision point). The harness branches every rule from here."""
+        if self.t == 0 or self.r > 0 or (self.fired and not self.config.retrigger):
+            return False
+        f = self.trigger.index(self.t + 1, obs, info or {})
+        return f is not None and (not self.fired or f != self.record.recoveries[-1]["f"])
+
+    def fork(self, rule: SelectionRule) -> RecoveryWrapper:
+        """A copy of this episode's wrapper state (bank, history, counters, rng, record) that continues
+        with ``rule``: shared-prefix branching. The policy and trigger objects are shared, so forking is
+        exact only for policies whose calls do not change their state (``deterministic``)."""
+        w = RecoveryWrapper.__new__(RecoveryWrapper)
+        w.policy, w.rule, w.trigger, w.config, w.chunk_length = (
+            self.policy,
+            rule,
+            self.trigger,
+            self.config,
+            self.chunk_length,
+        )
+        w.t, w.r, w.fired = self.t, self.r, self.fired
+        w.selection, w.ctx = copy.copy(self.selection), copy.copy(self.ctx)
+        w.history = list(self.history)
+        w.rng = np.random.default_rng()
+        w.rng.bit_generator.state = copy.deepcopy(self.rng.bit_generator.state)
+        rec = self.record
+        bank = None
+        if rec.bank is not None:  # tail extension appends to the milestone list: each branch its own
+            bank = copy.copy(rec.bank)
+            bank.milestones = list(rec.bank.milestones)
+        w.record = EpisodeRecord(
+            rec.instruction, bank, list(rec.modes), copy.deepcopy(rec.recoveries), rec.bank_seconds
+        )
+        return w
 
     def _enter_recovery(self, f: int, obs: Observation) -> None:
         bank = self.record.bank

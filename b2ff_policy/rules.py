@@ -49,6 +49,7 @@ class SelectionRule(Protocol):
 
     name: str
     uses_bank: bool
+    holds_selection: bool  # chunk_milestone is the selected milestone for every chunk (paper rules)
 
     def select(self, ctx: RecoveryContext) -> Selection: ...
 
@@ -60,6 +61,9 @@ class SelectionRule(Protocol):
 class _Rule:
     name = ""
     uses_bank = True
+    # chunk_milestone returns v* unchanged for all W chunks: two such rules choosing the same candidate
+    # produce the same episode (the harness reuses the candidate's branch, as the oracle runs it)
+    holds_selection = True
 
     def select(self, ctx: RecoveryContext) -> Selection:  # pragma: no cover - interface
         raise NotImplementedError
@@ -135,7 +139,7 @@ class JitteredNominal(_Rule):
     and perturbed with seeded Gaussian noise (std ``sigma`` in the policy's payload units, times the
     payload's own scale). Any gain from milestone *selection* must beat this."""
 
-    name, uses_bank = "jittered-nominal", False
+    name, uses_bank, holds_selection = "jittered-nominal", False, False
 
     def __init__(self, sigma: float = 0.1) -> None:
         self.sigma = sigma
@@ -153,6 +157,18 @@ class JitteredNominal(_Rule):
         scale = np.abs(p - np.asarray(ctx.policy.milestone_from_obs(obs).payload)) + 1e-3
         noisy = p + ctx.rng.normal(0.0, self.sigma, p.shape) * scale
         return Milestone(payload=noisy.astype(p.dtype))
+
+
+class ChosenCandidate(_Rule):
+    """Candidate number ``i`` of C_f (the last one if C_f is shorter): the oracle's per-candidate branch."""
+
+    def __init__(self, i: int) -> None:
+        self.i = i
+        self.name = f"candidate-{i}"
+
+    def select(self, ctx: RecoveryContext) -> Selection:
+        i = min(self.i, len(ctx.candidates) - 1)
+        return Selection(ctx.candidates[i].milestone, i)
 
 
 RULES: dict[str, Any] = {

@@ -34,7 +34,7 @@ def _run(job: tuple[str, str, str, list[dict], int]) -> list[dict]:
     import torch
 
     from b2ff_gym.env import B2FFLiberoEnv
-    from b2ff_policy.evaluate import run_recovery_episode
+    from b2ff_policy.harness import run_recovery_episode
     from b2ff_policy.recovery import RecoveryWrapper
     from b2ff_policy.reference.policy import ReferencePolicy
     from b2ff_policy.rules import make_rule

@@ -40,6 +40,8 @@ def shipped_checkpoint(suite: str) -> Path:
 class ReferencePolicy:
     """Load with ``ReferencePolicy.load(checkpoint_dir)``; then ``reset(instruction)`` per episode."""
 
+    deterministic = True  # plain feed-forward networks: shared-prefix branching is exact
+
     def __init__(self, net: Any, meta: dict[str, Any]) -> None:
         import torch
 

@@ -104,6 +104,33 @@ class FakeInjectEnv:
         done = bool(self.s[0] > self.goal)
         return {"state": self.s.copy()}, float(done), done, (not done and self.t >= self.horizon), self._info()
 
+    def snapshot(self):
+        return (self.t, self.s.copy(), self.injected)
+
+    def restore(self, snap):
+        self.t, s, self.injected = snap
+        self.s = s.copy()
+        return {"state": self.s.copy()}, self._info()
+
+
+class DeterministicFake(FakeForesightPolicy):
+    """Noise-free, so no call changes its outputs: shared-prefix branching is exact."""
+
+    deterministic = True
+
+    def __init__(self) -> None:
+        super().__init__(noise=0.0)
+
+
+def fake_instance(i: int = 0, ftype: str = "object_xy") -> dict:
+    return {
+        "id": f"fake-{i:03d}",
+        "suite": "Fake",
+        "task_id": 0,
+        "init_state_id": i,
+        "failure": {"type": ftype, "bin": 1},
+    }
+
 
 class ReturnsNaN(FakeForesightPolicy):
     def act(self, obs, milestone):

@@ -196,7 +196,7 @@ def test_bank_config_defaults_are_the_papers():
 def test_episode_runner_records_and_survives_a_bad_policy():
     from fake_policies import FakeInjectEnv, ReturnsNaN
 
-    from b2ff_policy.evaluate import run_recovery_episode
+    from b2ff_policy.harness import run_recovery_episode
 
     inst = {
         "id": "x-1",

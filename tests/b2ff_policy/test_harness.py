@@ -1,0 +1,81 @@
+"""Evaluation harness on the fake env: shared-prefix branching reproduces independent episodes, the
+candidate oracle and its labels, candidate-branch reuse, bad policies, the selector context."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from fake_policies import DeterministicFake, FakeInjectEnv, ReturnsNaN, fake_instance
+
+from b2ff_policy.harness import ORACLE, EvalConfig, run_instance
+from b2ff_policy.rules import RULES
+
+ALL = (ORACLE, *RULES)
+SAME = ("success", "sim_steps", "f", "chosen_offset", "chosen_index", "modes", "injected", "error")
+
+
+def _env():
+    return FakeInjectEnv(horizon=100, goal=0.8)
+
+
+def test_branched_rows_equal_independent_episodes():
+    cfg = EvalConfig(rules=tuple(RULES), seed=3)
+    branched = run_instance(_env(), DeterministicFake(), fake_instance(), cfg)
+    alone = run_instance(
+        _env(), DeterministicFake(), fake_instance(), EvalConfig(rules=tuple(RULES), seed=3, branching="off")
+    )
+    assert [r["rule"] for r in branched] == [r["rule"] for r in alone] == list(RULES)
+    for a, b in zip(branched, alone, strict=True):
+        assert {k: a[k] for k in SAME} == {k: b[k] for k in SAME}, a["rule"]
+        assert a["branched"] and not b["branched"]
+    assert len({r["success"] for r in branched}) == 2  # the case discriminates between rules
+
+
+def test_oracle_labels_and_candidate_branch_reuse():
+    rows = {r["rule"]: r for r in run_instance(_env(), DeterministicFake(), fake_instance(), EvalConfig(rules=ALL))}
+    o = rows[ORACLE]
+    assert o["candidate_indices"] == [2, 3, 4, 5, 7]  # f = 3, Delta = (-1, 0, 1, 2, 4)
+    assert len(o["labels"]) == 5 and o["success"] == any(o["labels"]) and 0 < sum(o["labels"]) < 5
+    for name, pos in (("fixed-previous", 0), ("fixed-current", 1), ("fixed-near", 2)):
+        assert rows[name]["success"] == o["labels"][pos] and rows[name]["chosen_offset"] == pos - 1
+    for name in ("fixed-previous", "fixed-current", "fixed-near", "random", "visual-nearest"):
+        assert rows[name]["reused"] and rows[name]["new_sim_steps"] == 0  # the oracle ran their candidate
+        assert rows[name]["success"] == o["labels"][o["candidate_indices"].index(rows[name]["chosen_index"])]
+    assert not rows["replan"]["reused"] and not rows["jittered-nominal"]["reused"]
+    # sim steps actually executed vs what independent episodes would have cost
+    executed = sum(r["new_sim_steps"] for r in rows.values())
+    independent = sum(r["sim_steps"] for n, r in rows.items() if n != ORACLE) + sum(o["candidate_sim_steps"])
+    assert o["new_sim_steps"] > o["prefix_sim_steps"] > 0  # the prefix is counted once, on the first row
+    assert executed < 0.7 * independent
+
+
+def test_episode_ending_before_the_trigger_gives_every_rule_that_episode():
+    env = FakeInjectEnv(horizon=100, goal=0.8, inject_step=95)  # success comes first
+    rows = run_instance(env, DeterministicFake(), fake_instance(), EvalConfig(rules=("no-fix", "fixed-near", ORACLE)))
+    assert all(r["success"] and not r["injected"] and r["f"] is None for r in rows)
+    assert [r["reused"] for r in rows] == [False, True, True] and rows[2]["labels"] == []
+
+
+def test_a_bad_policy_fails_its_rows_and_the_run_goes_on():
+    class Bad(ReturnsNaN):
+        deterministic = True
+
+    rows = run_instance(_env(), Bad(noise=0.0), fake_instance(), EvalConfig(rules=("no-fix", "fixed-near", ORACLE)))
+    assert all(not r["success"] and "invalid chunk" in r["error"] for r in rows)
+
+
+def test_oracle_context_holds_the_selector_sample():
+    rows = run_instance(_env(), DeterministicFake(), fake_instance(), EvalConfig(rules=(ORACLE,)), want_context=True)
+    ctx = rows[0]["_context"]
+    assert ctx["labels"].tolist() == rows[0]["labels"]
+    assert ctx["candidate_encodings"].shape == (5, 4) and ctx["candidate_payloads"].shape == (5, 4)
+    assert ctx["history/state"].shape == (4, 16)  # H_f: the last 4 decision-point observations, o_f last
+    np.testing.assert_array_equal(ctx["obs/state"], ctx["history/state"][-1])
+    assert ctx["candidate_offsets"].tolist() == [-1, 0, 1, 2, 4]
+
+
+def test_unknown_rule_and_branching_fail_before_running():
+    with pytest.raises(ValueError, match="did you mean .fixed-current"):
+        run_instance(_env(), DeterministicFake(), fake_instance(), EvalConfig(rules=("fixed-currnet",)))
+    with pytest.raises(ValueError, match="branching"):
+        run_instance(_env(), DeterministicFake(), fake_instance(), EvalConfig(branching="sometimes"))
