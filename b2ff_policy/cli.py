@@ -10,11 +10,12 @@ import tyro
 
 from b2ff_gym.cli import COMMANDS, dispatch
 from b2ff_policy.display import ShowBankConfig
+from b2ff_policy.leaderboard import LeaderboardConfig
 from b2ff_policy.reference.train import TrainConfig
 
 
 def main() -> None:
-    commands = {**COMMANDS, "train-policy": TrainConfig, "show-bank": ShowBankConfig}
+    commands = {**COMMANDS, "train-policy": TrainConfig, "show-bank": ShowBankConfig, "leaderboard": LeaderboardConfig}
     cmd = tyro.extras.subcommand_cli_from_dict(commands, prog="b2ff")
     if dispatch(cmd):
         return
@@ -22,6 +23,10 @@ def main() -> None:
         from b2ff_policy.reference.train import train_policy
 
         train_policy(cmd)
+    elif isinstance(cmd, LeaderboardConfig):
+        from b2ff_policy.leaderboard import run_leaderboard
+
+        run_leaderboard(cmd)
     elif isinstance(cmd, ShowBankConfig):
         from b2ff_policy.display import show_bank
 

@@ -45,8 +45,9 @@ def save_filmstrip(
     col_labels: list[str],
     row_labels: list[str],
     title: str = "",
+    boxes: dict[tuple[int, int], str] | None = None,
 ) -> Path:
-    """Grid of images (rows of equal length) with labels -> PNG."""
+    """Grid of images with labels -> PNG; ``boxes[(row, col)] = color`` frames a cell (thick for red)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -61,6 +62,11 @@ def save_filmstrip(
             ax.set_yticks([])
             if c < len(row):
                 ax.imshow(row[c])
+                color = (boxes or {}).get((r, c))
+                if color:
+                    for sp in ax.spines.values():
+                        sp.set_edgecolor(color)
+                        sp.set_linewidth(3.0 if color == "red" else 1.8)
             else:
                 ax.axis("off")
             if r == 0 and c < len(col_labels):
@@ -87,9 +93,13 @@ def bank_filmstrip(
     real: list[NDArray[np.uint8]] | None = None,
     title: str = "",
     camera: str = CAMERA,
+    candidates: list[int] | None = None,
+    chosen: int | None = None,
+    good: list[int] | None = None,
 ) -> Path:
     """PNG of o_0 and the imagined v_1..v_M (and, if ``real`` is given, the frames actually reached
-    after 0..M chunks, ``real[0]`` being o_0)."""
+    after 0..M chunks, ``real[0]`` being o_0). Bank indices in ``candidates`` (C_f) are framed blue
+    (green if in ``good``), the ``chosen`` one red."""
     first = np.asarray(obs0[camera], np.uint8) if camera in obs0 else milestone_image(policy, env, bank.origin, obs0)
     imagined = [first] + [milestone_image(policy, env, bank[m], obs0, camera) for m in range(1, len(bank) + 1)]
     rows, labels = [imagined], ["imagined"]
@@ -97,7 +107,11 @@ def bank_filmstrip(
         rows.append(list(real))
         labels.append("executed")
     cols = ["o_0"] + [f"v_{m}" for m in range(1, len(bank) + 1)]
-    return save_filmstrip(rows, path, col_labels=cols, row_labels=labels, title=title)
+    boxes = {(0, m): ("tab:green" if m in (good or []) else "tab:blue") for m in candidates or []}
+    if chosen is not None:
+        boxes[(0, chosen)] = "red"
+        cols[chosen] += " (v*)"
+    return save_filmstrip(rows, path, col_labels=cols, row_labels=labels, title=title, boxes=boxes)
 
 
 @dataclasses.dataclass(frozen=True)

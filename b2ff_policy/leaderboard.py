@@ -1,0 +1,404 @@
+"""``b2ff leaderboard``: every selection rule on the same held-out failure instances (issue 5, sec. 6).
+
+    b2ff leaderboard                                 # quick: 24 Object test instances, every rule + oracle
+    b2ff leaderboard --n 0 --suites Object Spatial   # whole test splits (150 instances per suite)
+    b2ff leaderboard --rules no-fix fixed-current oracle --backend ray
+
+Rows are the registered rules (``rules.RULES``) plus the candidate oracle as an upper bound; columns
+per suite All / Grip. / Obj. / Lay. and the average over suites, like the paper's per-suite
+selection-rule table. Cells: success with a Wilson 95% interval; each rule is tested against
+``no-fix`` with an exact McNemar test on the paired instances (every rule meets the same failure).
+
+Writes into ``--out`` (default ``runs/leaderboard``):
+
+    episodes.jsonl                 one line per (instance, rule): resumable, a killed run loses nothing
+    leaderboard.md / .csv / .json  the table (json: also config, timings, shared-prefix savings)
+    success_by_type.png            success by failure type per rule, oracle dashed
+    oracle_<suite>_<split>.hdf5    the oracle's per-candidate labels + contexts (selector supervision)
+    qualitative/                   a few episodes: bank filmstrip (chosen milestone boxed) + MP4s
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from b2ff_policy.harness import BRANCHING, ORACLE, EvalConfig
+from b2ff_policy.runner import BACKENDS, load_done, run_jobs
+
+TYPES = ("gripper_xy", "object_xy", "object_laydown")
+TYPE_SHORT = {"gripper_xy": "Grip.", "object_xy": "Obj.", "object_laydown": "Lay."}
+
+
+@dataclasses.dataclass(frozen=True)
+class LeaderboardConfig:
+    """Compare selection rules on held-out failure instances."""
+
+    suites: tuple[str, ...] = ()  # default: every suite with a shipped reference checkpoint
+    checkpoints: tuple[Path, ...] = ()  # reference-policy dirs, one per suite (default: the shipped ones)
+    split: str = "test"  # instance split (test: held out; train: for choosing things)
+    n: int = 24  # instances per suite, balanced over failure types; 0: the whole split
+    rules: tuple[str, ...] = ()  # default: every registered rule, then the oracle
+    trigger: str = "controlled"
+    seed: int = 0
+    branching: str = "auto"  # shared-prefix branching: auto (deterministic policies) | on | off
+    workers: int = 2
+    backend: str = "process"  # process | ray
+    qualitative: int = 1  # instances shown as a bank filmstrip + MP4s (0: none)
+    out: Path = Path("runs/leaderboard")
+
+    def validate(self) -> None:
+        from b2ff_policy.rules import make_rule
+        from b2ff_policy.triggers import make_trigger
+
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend {self.backend!r} is not one of {', '.join(BACKENDS)}")
+        if self.branching not in BRANCHING:
+            raise ValueError(f"branching {self.branching!r} is not one of {', '.join(BRANCHING)}")
+        if self.n < 0:
+            raise ValueError(f"n must be >= 0, not {self.n}")
+        for r in self.rules:
+            if r != ORACLE:
+                make_rule(r)
+        make_trigger(self.trigger)
+
+
+def default_rules() -> tuple[str, ...]:
+    from b2ff_policy.rules import RULES
+
+    return (*RULES, ORACLE)
+
+
+def balanced(insts: list[dict[str, Any]], n: int) -> list[dict[str, Any]]:
+    """The first ``n`` recoverable instances round-robin over failure types (0: all of them). Split files
+    are ordered by type, so a plain prefix would hold one type only."""
+    usable = [i for i in insts if i.get("recoverable", True)]
+    if n == 0 or n >= len(usable):
+        return usable
+    by_type: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for i in usable:
+        by_type[i["failure"]["type"]].append(i)
+    queues = [list(by_type[t]) for t in sorted(by_type)]
+    out: list[dict[str, Any]] = []
+    while len(out) < n:
+        for q in queues:
+            if q and len(out) < n:
+                out.append(q.pop(0))
+    return out
+
+
+# ---------------------------------------------------------------------- statistics
+def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score 95% interval of k successes in n trials."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = k / n
+    den = 1 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, mid - half), min(1.0, mid + half))
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar p-value: b, c = discordant pairs (rule only / baseline only succeeded)."""
+    m = b + c
+    if m == 0:
+        return 1.0
+    tail = sum(math.comb(m, i) for i in range(min(b, c) + 1)) / 2**m
+    return min(1.0, 2 * tail)
+
+
+# ---------------------------------------------------------------------- workers
+def _key(r: dict[str, Any]) -> tuple:
+    return (r["policy"], r["instance"], r["rule"], r["seed"])
+
+
+def _worker(job: tuple[str, str, list[tuple[dict, tuple[str, ...]]], EvalConfig, bool]) -> list[dict]:
+    """One env and one policy per job; instances of one task in a row (a task switch rebuilds the model)."""
+    import torch
+
+    from b2ff_gym.env import B2FFLiberoEnv
+    from b2ff_policy.harness import run_instance
+    from b2ff_policy.reference.policy import ReferencePolicy
+
+    torch.set_num_threads(1)
+    suite, ckpt, items, cfg, want_context = job
+    policy = ReferencePolicy.load(ckpt)
+    env = B2FFLiberoEnv(suite, inject=True, obs_mode="state", action_chunk=policy.chunk_length)
+    rows: list[dict] = []
+    try:
+        for inst, rules in items:
+            for r in run_instance(env, policy, inst, dataclasses.replace(cfg, rules=rules), want_context=want_context):
+                rows.append({"policy": ckpt, **r})
+    finally:
+        env.close()
+    return rows
+
+
+def _oracle_path(cfg: LeaderboardConfig, suite: str) -> Path:
+    return cfg.out / f"oracle_{suite}_{cfg.split}.hdf5"
+
+
+# ---------------------------------------------------------------------- main
+def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
+    """Run (resumably) and write the report; returns the JSON summary."""
+    from b2ff_gym.instances import load_instances
+    from b2ff_gym.suites import SUITES, get_suite
+    from b2ff_policy import oracle_data
+    from b2ff_policy.reference.policy import CHECKPOINTS, shipped_checkpoint
+
+    cfg.validate()
+    rules = tuple(cfg.rules) or default_rules()
+    suites = [get_suite(s).name for s in cfg.suites] or [
+        s for s in SUITES if (CHECKPOINTS / s / "config.json").exists()
+    ]
+    if not suites:
+        raise FileNotFoundError("no shipped reference checkpoint: pass --suites and --checkpoints")
+    if cfg.checkpoints and len(cfg.checkpoints) != len(suites):
+        raise ValueError(f"give one checkpoint per suite ({len(suites)}), not {len(cfg.checkpoints)}")
+    ckpts = {s: str(c) for s, c in zip(suites, cfg.checkpoints or [shipped_checkpoint(s) for s in suites], strict=True)}
+    insts = {s: balanced(load_instances(s, cfg.split), cfg.n) for s in suites}
+    ecfg = EvalConfig(rules=rules, trigger=cfg.trigger, seed=cfg.seed, branching=cfg.branching)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    path = cfg.out / "episodes.jsonl"
+    done = load_done(path, _key)
+
+    jobs = []
+    for s in suites:
+        items = []
+        for inst in sorted(insts[s], key=lambda i: (i["task_id"], i["id"])):
+            todo = tuple(r for r in rules if (ckpts[s], inst["id"], r, cfg.seed) not in done)
+            if (
+                ORACLE in rules
+                and ORACLE not in todo
+                and not oracle_data.has_sample(_oracle_path(cfg, s), inst["id"], cfg.seed)
+            ):
+                todo = (*todo, ORACLE)  # its dataset sample is missing: rerun it
+            if todo:
+                items.append((inst, todo))
+        per_job = max(1, min(6, -(-len(items) // max(1, cfg.workers))))
+        jobs += [(s, ckpts[s], items[k : k + per_job], ecfg, ORACLE in rules) for k in range(0, len(items), per_job)]
+    total = sum(len(j[2]) for j in jobs)
+    meta_by_id = {i["id"]: i for s in suites for i in insts[s]}
+
+    def store(rows: list[dict]) -> list[dict]:
+        for r in rows:
+            ctx = r.pop("_context", None)
+            if ctx is not None:
+                inst = meta_by_id[r["instance"]]
+                attrs = {
+                    "instance": r["instance"],
+                    "suite": r["suite"],
+                    "task_id": r["task_id"],
+                    "type": r["type"],
+                    "bin": r["bin"],
+                    "seed": r["seed"],
+                    "policy": r["policy"],
+                    "init_state_id": inst["init_state_id"],
+                }
+                oracle_data.write_sample(_oracle_path(cfg, r["suite"]), r["instance"], r["seed"], ctx, attrs)
+        return rows
+
+    t0 = time.perf_counter()
+    run_jobs(
+        path,
+        _worker,
+        jobs,
+        total,
+        workers=cfg.workers,
+        desc="leaderboard instances",
+        key=_key,
+        done=done,
+        backend=cfg.backend,
+        on_rows=store,
+        progress=lambda rows: len({r["instance"] for r in rows}),
+        unit="inst",
+    )
+    wall = time.perf_counter() - t0
+    summary = report(cfg, suites, ckpts, insts, rules, done, wall_seconds=wall, ran_instances=total)
+    if cfg.qualitative > 0:
+        from b2ff_policy.qualitative import write_qualitative
+
+        summary["qualitative"] = write_qualitative(cfg, suites, ckpts, insts, rules, done, summary)
+        (cfg.out / "leaderboard.json").write_text(json.dumps(summary, indent=1) + "\n")
+        _write_markdown(cfg, summary)
+    print((cfg.out / "leaderboard.md").read_text())
+    return summary
+
+
+def _cell(k: int, n: int) -> dict[str, Any]:
+    lo, hi = wilson(k, n)
+    return {"k": k, "n": n, "rate": k / n if n else math.nan, "lo": lo, "hi": hi}
+
+
+def report(
+    cfg: LeaderboardConfig,
+    suites: list[str],
+    ckpts: dict[str, str],
+    insts: dict[str, list[dict]],
+    rules: tuple[str, ...],
+    done: dict,
+    *,
+    wall_seconds: float = 0.0,
+    ran_instances: int = 0,
+) -> dict[str, Any]:
+    """Tables from the finished rows of the selected instances: md, csv, json and the PNG."""
+    cells: dict[str, dict[str, dict[str, Any]]] = defaultdict(dict)  # rule -> "suite/type" -> cell
+    tests: dict[str, dict[str, dict[str, Any]]] = defaultdict(dict)  # rule -> suite -> mcnemar
+    missing = 0
+    steps = {"executed": 0, "independent": 0}
+    for s in suites:
+        got = {(i["id"], r): done.get((ckpts[s], i["id"], r, cfg.seed)) for i in insts[s] for r in rules}
+        missing += sum(v is None for v in got.values())
+        for r in rules:
+            rows = [got[(i["id"], r)] for i in insts[s] if got[(i["id"], r)] is not None]
+            cells[r][f"{s}/all"] = _cell(sum(x["success"] for x in rows), len(rows))
+            for t in TYPES:
+                sub = [x for x in rows if x["type"] == t]
+                cells[r][f"{s}/{t}"] = _cell(sum(x["success"] for x in sub), len(sub))
+            if r != "no-fix" and "no-fix" in rules:
+                pairs = [(got[(i["id"], r)], got[(i["id"], "no-fix")]) for i in insts[s]]
+                pairs = [(a["success"], b["success"]) for a, b in pairs if a is not None and b is not None]
+                b = sum(a and not c for a, c in pairs)
+                c = sum(c and not a for a, c in pairs)
+                tests[r][s] = {"rule_only": b, "no_fix_only": c, "p": mcnemar_exact(b, c), "pairs": len(pairs)}
+            for x in rows:
+                steps["executed"] += int(x.get("new_sim_steps", x["sim_steps"]))
+                steps["independent"] += sum(x.get("candidate_sim_steps") or []) if r == ORACLE else int(x["sim_steps"])
+    for r in rules:
+        rates = [cells[r][f"{s}/all"]["rate"] for s in suites]
+        cells[r]["avg"] = {"rate": float(np.mean(rates)) if rates else math.nan}
+    saved = 1 - steps["executed"] / steps["independent"] if steps["independent"] else 0.0
+    summary = {
+        "config": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(cfg).items()},
+        "rules": list(rules),
+        "suites": suites,
+        "checkpoints": ckpts,
+        "instances": {s: len(insts[s]) for s in suites},
+        "missing_rows": missing,
+        "cells": cells,
+        "mcnemar_vs_no_fix": tests,
+        "sim_steps": {**steps, "saved_fraction": saved},
+        "wall_seconds": round(wall_seconds, 1),
+        "ran_instances": ran_instances,
+    }
+    (cfg.out / "leaderboard.json").write_text(json.dumps(summary, indent=1) + "\n")
+    _write_csv(cfg, summary)
+    _write_markdown(cfg, summary)
+    _plot(cfg, summary)
+    return summary
+
+
+def _pct(c: dict[str, Any], ci: bool = False) -> str:
+    if not c.get("n") and "k" in c:
+        return "-"
+    s = f"{100 * c['rate']:.1f}"
+    return s + (f" [{100 * c['lo']:.0f}–{100 * c['hi']:.0f}]" if ci else "")
+
+
+def _write_markdown(cfg: LeaderboardConfig, sm: dict[str, Any]) -> None:
+    suites, rules, cells = sm["suites"], sm["rules"], sm["cells"]
+    lines = [
+        f"# B2FF leaderboard — `{cfg.split}` split, seed {cfg.seed}",
+        "",
+        "Success (%) per suite and failure type (Grip. = gripper XY offset, Obj. = object XY shift, Lay. = object",
+        "laydown); *All* with its Wilson 95% interval. *p*: exact McNemar test against `no-fix` on the paired",
+        "instances. `oracle` = best candidate in hindsight (upper bound, not deployable).",
+        "",
+        "Instances: "
+        + ", ".join(f"{s} {sm['instances'][s]}" for s in suites)
+        + ". Policies: "
+        + ", ".join(f"{s} `{sm['checkpoints'][s]}`" for s in suites)
+        + ".",
+        "",
+    ]
+    head = ["rule"]
+    for s in suites:
+        head += [f"{s} All", *(f"{s} {TYPE_SHORT[t]}" for t in TYPES), f"{s} p"]
+    head.append("Avg")
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rules:
+        row = [f"**{r}**" if r == ORACLE else r]
+        for s in suites:
+            row.append(_pct(cells[r][f"{s}/all"], ci=True))
+            row += [_pct(cells[r][f"{s}/{t}"]) for t in TYPES]
+            t = sm["mcnemar_vs_no_fix"].get(r, {}).get(s)
+            row.append(f"{t['p']:.3f} (+{t['rule_only']}/−{t['no_fix_only']})" if t else "")
+        row.append(f"{100 * cells[r]['avg']['rate']:.1f}")
+        lines.append("| " + " | ".join(row) + " |")
+    st = sm["sim_steps"]
+    lines += [
+        "",
+        f"Shared-prefix branching: {st['executed']:,} sim steps executed for episodes that would take "
+        f"{st['independent']:,} run independently ({100 * st['saved_fraction']:.1f}% saved). "
+        f"Wall time of this run: {sm['wall_seconds']} s for {sm['ran_instances']} instances not already done.",
+    ]
+    if sm["missing_rows"]:
+        lines.append(f"\n**{sm['missing_rows']} (instance, rule) results are missing** (a failed or interrupted run).")
+    if sm.get("qualitative"):
+        lines += ["", "## Qualitative episodes", ""]
+        for q in sm["qualitative"]:
+            lines.append(f"- `{q['instance']}` ({q['type']}): bank filmstrip [{q['filmstrip']}]({q['filmstrip']})")
+            for v in q["videos"]:
+                lines.append(
+                    f"  - `{v['rule']}`: {'success' if v['success'] else 'failure'} — [{v['mp4']}]({v['mp4']})"
+                )
+    lines += [
+        "",
+        "Files: `episodes.jsonl` (per episode), `leaderboard.csv`, `leaderboard.json`, `success_by_type.png`.",
+    ]
+    (cfg.out / "leaderboard.md").write_text("\n".join(lines) + "\n")
+
+
+def _write_csv(cfg: LeaderboardConfig, sm: dict[str, Any]) -> None:
+    import csv
+
+    with open(cfg.out / "leaderboard.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["suite", "rule", "type", "n", "successes", "rate", "wilson_lo", "wilson_hi", "mcnemar_p_vs_no_fix"])
+        for r in sm["rules"]:
+            for s in sm["suites"]:
+                p = sm["mcnemar_vs_no_fix"].get(r, {}).get(s, {}).get("p", "")
+                for t in ("all", *TYPES):
+                    c = sm["cells"][r][f"{s}/{t}"]
+                    w.writerow([s, r, t, c["n"], c["k"], c["rate"], c["lo"], c["hi"], p if t == "all" else ""])
+
+
+def _plot(cfg: LeaderboardConfig, sm: dict[str, Any]) -> None:
+    """Success by failure type per rule; the oracle as a dashed line per type (paper Fig. 'Failure-
+    injected LIBERO analysis' (a))."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    suites, rules = sm["suites"], [r for r in sm["rules"] if r != ORACLE]
+    fig, axes = plt.subplots(
+        1, len(suites), figsize=(1.2 + 0.55 * len(rules) * len(TYPES) / 2 * len(suites), 3.2), squeeze=False
+    )
+    width = 0.8 / max(1, len(rules))
+    cmap = plt.get_cmap("tab10")
+    for ax, s in zip(axes[0], suites, strict=True):
+        for j, r in enumerate(rules):
+            xs = np.arange(len(TYPES)) + (j - (len(rules) - 1) / 2) * width
+            ys = [100 * sm["cells"][r][f"{s}/{t}"]["rate"] for t in TYPES]
+            ax.bar(xs, ys, width, label=r, color=cmap(j % 10))
+        if ORACLE in sm["rules"]:
+            for i, t in enumerate(TYPES):
+                y = 100 * sm["cells"][ORACLE][f"{s}/{t}"]["rate"]
+                ax.hlines(y, i - 0.45, i + 0.45, colors="k", linestyles="dashed", label="oracle" if i == 0 else None)
+        ax.set_xticks(np.arange(len(TYPES)), [TYPE_SHORT[t] for t in TYPES])
+        ax.set_ylim(0, 100)
+        ax.set_title(f"{s} ({sm['instances'][s]} instances)", fontsize=9)
+        ax.set_ylabel("success (%)")
+    axes[0][-1].legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.tight_layout()
+    fig.savefig(cfg.out / "success_by_type.png", dpi=150)
+    plt.close(fig)

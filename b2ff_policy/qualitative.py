@@ -1,0 +1,180 @@
+"""Qualitative leaderboard output (issue 5, sec. 6): for a few instances, the familiar-future bank as a
+filmstrip with C_f framed and the chosen milestone boxed, and each shown rule's rollout as an MP4.
+
+The episodes are replayed one env step at a time with a renderer (the leaderboard itself runs without
+one); the replay must reproduce the leaderboard's row (success, sim steps), which the report states.
+A coloured bar on top of each frame shows the mode: green = joint (nominal), orange = action-only
+(recovery window), red once the failure has been injected and before recovery starts.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+from b2ff_policy.harness import ORACLE
+
+BAR = {"joint": (40, 170, 60), "action-only": (240, 140, 20)}
+
+
+def _pick_instances(insts: list[dict], rows: dict[str, dict], k: int) -> list[dict]:
+    """Instances whose oracle labels are mixed first (where the choice matters), then the rest."""
+    mixed = [
+        i
+        for i in insts
+        if 0 < sum((rows.get(i["id"]) or {}).get("labels") or []) < len((rows.get(i["id"]) or {}).get("labels") or [])
+    ]
+    rest = [i for i in insts if i not in mixed]
+    return (mixed + rest)[:k]
+
+
+def _best_rule(summary: dict[str, Any], suite: str, rules: tuple[str, ...]) -> str | None:
+    cands = [r for r in rules if r not in (ORACLE, "no-fix")]
+    if not cands:
+        return None
+    return max(cands, key=lambda r: summary["cells"][r][f"{suite}/all"]["rate"])
+
+
+def record_episode(env: Any, wrapper: Any, instance: dict[str, Any], seed: int) -> dict[str, Any]:
+    """Replay one wrapped episode step by step (``env`` made with ``action_chunk=None`` and
+    ``render_mode="rgb_array"``); frames with the mode bar, decision-point frames, outcome."""
+    opts = {"instance": {k: instance[k] for k in ("suite", "task_id", "init_state_id", "failure")}}
+    obs, info = env.reset(seed=seed, options=opts)
+    wrapper.reset(info["instruction"], seed=seed)
+    frames, decisions = [], [env.render()]
+    term = trunc = False
+    while not (term or trunc):
+        a = wrapper.step(obs, info)
+        if not isinstance(a, np.ndarray) or a.shape != (wrapper.chunk_length, 7) or not np.all(np.isfinite(a)):
+            break
+        mode = wrapper.record.modes[-1]
+        for k in range(wrapper.chunk_length):
+            obs, _, term, trunc, info = env.step(a[k])
+            img = np.array(env.render())
+            color = BAR[mode]
+            if mode == "joint" and (info.get("failure") or {}).get("injected") and not wrapper.record.recoveries:
+                color = (220, 40, 40)
+            img[: max(2, img.shape[0] // 32)] = color
+            frames.append(img)
+            if term or trunc:
+                break
+        decisions.append(np.array(env.render()))
+    return {
+        "frames": frames,
+        "decisions": decisions,
+        "success": bool(term),
+        "sim_steps": int(info.get("episode_sim_steps", 0)),
+        "record": wrapper.record,
+    }
+
+
+def _filmstrip(env, policy, inst, cfg, done, ckpt, summary, rules, ep, shown_rule, png) -> None:
+    """The bank imagined from o_0 (rebuilt: it depends on o_0 only), C_f framed (green: the oracle's
+    successful candidates, blue: failing ones), the best bank rule's choice boxed red; below, the frames
+    the video's rule reached at each decision point."""
+    from b2ff_policy.bank import BankConfig, FamiliarFutureBank
+    from b2ff_policy.display import bank_filmstrip
+
+    opts = {"instance": {k: inst[k] for k in ("suite", "task_id", "init_state_id", "failure")}}
+    obs0, info = env.reset(seed=cfg.seed, options=opts)
+    policy.reset(info["instruction"], seed=cfg.seed)
+    bank = FamiliarFutureBank.build(policy, obs0, BankConfig().size)
+    row = lambda r: done.get((ckpt, inst["id"], r, cfg.seed))  # noqa: E731
+    anyrow = next((row(r) for r in rules if row(r) and row(r).get("candidate_indices")), None)
+    cands = list(anyrow["candidate_indices"]) if anyrow else []
+    if cands:
+        bank.extend_to(max(cands))
+    labels = (row(ORACLE) or {}).get("labels") or []
+    bank_rules = [r for r in rules if r not in (ORACLE, "no-fix") and row(r) and row(r).get("chosen_index") is not None]
+    suite = inst["suite"]
+    best = max(bank_rules, key=lambda r: summary["cells"][r][f"{suite}/all"]["rate"]) if bank_rules else None
+    chosen = row(best)["chosen_index"] if best else None
+    f = anyrow["f"] if anyrow else None
+    title = f"{inst['id']} ({inst['failure']['type']}): f={f}, C_f={cands}"
+    if best:
+        title += f"; red: {best}'s v*"
+    if labels:
+        title += f"; green: oracle successes ({sum(labels)}/{len(labels)})"
+    title += f"; executed: {shown_rule}"
+    bank_filmstrip(
+        policy,
+        env,
+        bank,
+        {**obs0, "agentview_image": ep["decisions"][0]},
+        png,
+        real=ep["decisions"][: len(bank) + 1],
+        title=title,
+        candidates=cands,
+        chosen=chosen,
+        good=[c for c, ok in zip(cands, labels, strict=False) if ok],
+    )
+
+
+def write_qualitative(
+    cfg: Any,
+    suites: list[str],
+    ckpts: dict[str, str],
+    insts: dict[str, list[dict]],
+    rules: tuple[str, ...],
+    done: dict,
+    summary: dict,
+) -> list[dict[str, Any]]:
+    """Filmstrip + MP4s for ``cfg.qualitative`` instances per suite; returns their index for the report."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import imageio.v2 as imageio
+
+    from b2ff_gym.env import B2FFLiberoEnv
+    from b2ff_policy.recovery import RecoveryWrapper
+    from b2ff_policy.reference.policy import ReferencePolicy
+    from b2ff_policy.rules import make_rule
+    from b2ff_policy.triggers import make_trigger
+
+    qdir = cfg.out / "qualitative"
+    qdir.mkdir(parents=True, exist_ok=True)
+    out: list[dict[str, Any]] = []
+    for s in suites:
+        policy = ReferencePolicy.load(ckpts[s])
+        oracle_rows = {i["id"]: done.get((ckpts[s], i["id"], ORACLE, cfg.seed)) for i in insts[s]}
+        best = _best_rule(summary, s, rules)
+        shown = [r for r in ("no-fix", best) if r is not None and r in rules]
+        if not shown:
+            continue
+        env = B2FFLiberoEnv(
+            s, inject=True, obs_mode="state", decision_chunk=policy.chunk_length, render_mode="rgb_array"
+        )
+        try:
+            for inst in _pick_instances(insts[s], oracle_rows, cfg.qualitative):
+                entry: dict[str, Any] = {
+                    "suite": s,
+                    "instance": inst["id"],
+                    "type": inst["failure"]["type"],
+                    "videos": [],
+                }
+                strip_ep = None
+                for r in shown:
+                    w = RecoveryWrapper(policy, make_rule(r), make_trigger(cfg.trigger))
+                    ep = record_episode(env, w, inst, cfg.seed)
+                    mp4 = qdir / f"{inst['id']}_{r}.mp4"
+                    imageio.mimsave(mp4, ep["frames"], fps=20, macro_block_size=1)
+                    row = done.get((ckpts[s], inst["id"], r, cfg.seed))
+                    same = row is not None and row["success"] == ep["success"] and row["sim_steps"] == ep["sim_steps"]
+                    entry["videos"].append(
+                        {
+                            "rule": r,
+                            "mp4": str(mp4.relative_to(cfg.out)),
+                            "success": ep["success"],
+                            "matches_leaderboard": same,
+                        }
+                    )
+                    if r == shown[-1]:
+                        strip_ep = ep
+                assert strip_ep is not None
+                png = qdir / f"{inst['id']}_bank.png"
+                _filmstrip(env, policy, inst, cfg, done, ckpts[s], summary, rules, strip_ep, shown[-1], png)
+                entry["filmstrip"] = str(png.relative_to(cfg.out))
+                out.append(entry)
+        finally:
+            env.close()
+    return out
