@@ -38,6 +38,17 @@ def load_done(path: Path, key: Key) -> dict[Hashable, dict[str, Any]]:
     return done
 
 
+def _drop_torn_tail(path: Path) -> None:
+    """Cut a last line without its newline (a writer killed mid-line), so appended rows stay whole."""
+    if not path.exists() or path.stat().st_size == 0:
+        return
+    data = path.read_bytes()
+    if data.endswith(b"\n"):
+        return
+    with open(path, "r+b") as f:
+        f.truncate(data.rfind(b"\n") + 1)
+
+
 def _process_results(worker: Callable, jobs: list[Any], workers: int) -> Iterator[list[dict[str, Any]]]:
     if workers <= 1:  # in-process: simplest to debug, no spawn cost
         for j in jobs:
@@ -95,6 +106,7 @@ def run_jobs(
     if total == 0:
         return
     path.parent.mkdir(parents=True, exist_ok=True)
+    _drop_torn_tail(path)
     results = _ray_results if backend == "ray" else _process_results
     with open(path, "a") as f:
         bar = tqdm(total=total, desc=desc, unit=unit)

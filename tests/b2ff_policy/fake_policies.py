@@ -135,3 +135,11 @@ def fake_instance(i: int = 0, ftype: str = "object_xy") -> dict:
 class ReturnsNaN(FakeForesightPolicy):
     def act(self, obs, milestone):
         return np.full((self.chunk_length, 7), np.nan, np.float32)
+
+
+def fake_job(job):
+    """A runner job for the resume tests: (ids, fail_on) -> rows; raises on ``fail_on`` (a "kill")."""
+    ids, fail_on = job
+    if fail_on in ids:
+        raise RuntimeError(f"killed at {fail_on}")
+    return [{"instance": i, "rule": "r", "seed": 0, "success": i % 2 == 0} for i in ids]

@@ -1,0 +1,104 @@
+"""Leaderboard statistics and report files; a real short leaderboard run (ci_slow)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import pytest
+
+from b2ff_policy.harness import ORACLE
+from b2ff_policy.leaderboard import LeaderboardConfig, balanced, mcnemar_exact, report, wilson
+
+
+def test_wilson_interval_known_values():
+    lo, hi = wilson(8, 10)
+    assert lo == pytest.approx(0.4902, abs=1e-3) and hi == pytest.approx(0.9433, abs=1e-3)
+    assert wilson(0, 5)[0] == 0.0 and wilson(5, 5)[1] == 1.0
+    assert all(math.isnan(x) for x in wilson(0, 0))
+
+
+def test_exact_mcnemar():
+    assert mcnemar_exact(0, 0) == 1.0
+    assert mcnemar_exact(5, 0) == pytest.approx(2 / 32)  # all 5 discordant pairs one way
+    assert mcnemar_exact(3, 3) == 1.0
+    assert mcnemar_exact(10, 2) == pytest.approx(0.0386, abs=1e-3)
+
+
+def _inst(i, t):
+    return {"id": f"x-{i}", "suite": "Object", "task_id": 0, "failure": {"type": t, "bin": 0}}
+
+
+def test_balanced_interleaves_failure_types():
+    insts = [_inst(i, "gripper_xy") for i in range(5)] + [_inst(10 + i, "object_xy") for i in range(5)]
+    insts.append({**_inst(99, "object_laydown"), "recoverable": False})
+    got = balanced(insts, 4)
+    assert [g["failure"]["type"] for g in got] == ["gripper_xy", "object_xy"] * 2
+    assert len(balanced(insts, 0)) == 10  # 0: the whole split, recoverable only
+
+
+def test_report_counts_pairs_and_writes_every_file(tmp_path):
+    cfg = LeaderboardConfig(out=tmp_path, suites=("Object",))
+    types = ["gripper_xy", "object_xy", "object_laydown"] * 2
+    insts = {"Object": [_inst(i, t) for i, t in enumerate(types)]}
+    nofix = [True, False, False, True, False, False]
+    fixed = [True, True, True, True, False, True]
+    done = {}
+    for i, inst in enumerate(insts["Object"]):
+        for rule, ok in (("no-fix", nofix[i]), ("fixed-current", fixed[i]), (ORACLE, nofix[i] or fixed[i])):
+            row = {
+                "instance": inst["id"],
+                "rule": rule,
+                "type": inst["failure"]["type"],
+                "success": ok,
+                "sim_steps": 100,
+            }
+            row["new_sim_steps"] = 100 if rule == "no-fix" else 40
+            if rule == ORACLE:
+                row["candidate_sim_steps"] = [100, 100]
+            done[("ck", inst["id"], rule, 0)] = row
+    sm = report(cfg, ["Object"], {"Object": "ck"}, insts, ("no-fix", "fixed-current", ORACLE), done)
+    c = sm["cells"]["fixed-current"]
+    assert (c["Object/all"]["k"], c["Object/all"]["n"]) == (5, 6) and c["Object/object_xy"]["k"] == 1
+    t = sm["mcnemar_vs_no_fix"]["fixed-current"]["Object"]
+    assert (t["rule_only"], t["no_fix_only"]) == (3, 0) and t["p"] == pytest.approx(0.25)
+    assert sm["sim_steps"]["executed"] == 6 * 180 and sm["sim_steps"]["independent"] == 6 * 400
+    md = (tmp_path / "leaderboard.md").read_text()
+    assert "| fixed-current | 83.3 [44–97]" in md and "**oracle**" in md
+    rows = list(csv.DictReader(open(tmp_path / "leaderboard.csv")))
+    assert len(rows) == 3 * 4 and {r["rule"] for r in rows} == {"no-fix", "fixed-current", ORACLE}
+    assert json.loads((tmp_path / "leaderboard.json").read_text())["instances"] == {"Object": 6}
+    assert (tmp_path / "success_by_type.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+@pytest.mark.ci_slow
+def test_real_short_leaderboard_run_and_resume(tmp_path):
+    from b2ff_policy.leaderboard import run_leaderboard
+    from b2ff_policy.oracle_data import label_mix, load_oracle_dataset
+
+    cfg = LeaderboardConfig(n=1, rules=("no-fix", "fixed-current", ORACLE), workers=1, qualitative=1, out=tmp_path)
+    sm = run_leaderboard(cfg)
+    assert sm["instances"] == {"Object": 1} and sm["missing_rows"] == 0
+    lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 3
+    rows = {json.loads(x)["rule"]: json.loads(x) for x in lines}
+    assert rows["fixed-current"]["chosen_offset"] == 0 and rows["no-fix"]["chosen_offset"] is None
+    o = rows[ORACLE]
+    assert o["success"] == any(o["labels"]) and len(o["labels"]) == len(o["candidate_indices"])
+    assert (
+        rows["fixed-current"]["success"] == o["labels"][o["candidate_offsets"].index(0)]
+        if "candidate_offsets" in o
+        else True
+    )
+    samples = load_oracle_dataset(tmp_path / "oracle_Object_test.hdf5")
+    assert len(samples) == 1 and sum(label_mix(samples).values()) == 1
+    q = sm["qualitative"][0]
+    assert all(v["matches_leaderboard"] for v in q["videos"])  # the rendered replay is the same episode
+    assert (tmp_path / q["filmstrip"]).exists() and all(
+        (tmp_path / v["mp4"]).stat().st_size > 1000 for v in q["videos"]
+    )
+    # a second run finds everything done: no new episodes
+    sm2 = run_leaderboard(LeaderboardConfig(**{**cfg.__dict__, "qualitative": 0}))
+    assert sm2["ran_instances"] == 0 and len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 3

@@ -1,0 +1,60 @@
+"""Resumable JSONL runner: a killed run restarts without losing or duplicating a record; Ray backend."""
+
+from __future__ import annotations
+
+import json
+
+import fake_policies
+import pytest
+from fake_policies import fake_job
+
+from b2ff_policy.runner import load_done, run_jobs
+
+
+def _key(r):
+    return (r["instance"], r["rule"], r["seed"])
+
+
+def _run(path, ids, fail_on=None, workers=1, backend="process"):
+    done = load_done(path, _key)
+    todo = [i for i in ids if (i, "r", 0) not in done]
+    jobs = [(todo[k : k + 2], fail_on) for k in range(0, len(todo), 2)]
+    run_jobs(path, fake_job, jobs, len(todo), workers=workers, desc="t", key=_key, done=done, backend=backend)
+    return done
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_resume_after_a_kill_loses_and_duplicates_nothing(tmp_path, workers):
+    path = tmp_path / "ep.jsonl"
+    with pytest.raises(RuntimeError, match="killed at 7"):
+        _run(path, list(range(10)), fail_on=7, workers=workers)
+    before = [json.loads(x) for x in path.read_text().splitlines()]
+    assert 0 < len(before) < 10 and all(r["instance"] != 7 for r in before)
+    with open(path, "a") as f:
+        f.write('{"instance": 9, "rule": "r", "se')  # torn last line of a killed writer
+    _run(path, list(range(10)), workers=workers)
+    lines = path.read_text().splitlines()
+    ids = sorted(json.loads(x)["instance"] for x in lines)  # every line parses: the torn one was cut
+    assert ids == list(range(10))  # each record exactly once
+
+
+def test_unknown_backend_is_a_clear_error(tmp_path):
+    with pytest.raises(ValueError, match="process, ray"):
+        run_jobs(
+            tmp_path / "x.jsonl", fake_job, [([1], None)], 1, workers=1, desc="t", key=_key, done={}, backend="dask"
+        )
+
+
+def test_ray_backend_runs_the_same_rows(tmp_path):
+    ray = pytest.importorskip("ray")  # installed by .ci/setup (the `ray` extra)
+    from ray import cloudpickle
+
+    cloudpickle.register_pickle_by_value(fake_policies)  # the test module is not importable on Ray's workers
+    try:
+        done = _run(tmp_path / "ray.jsonl", list(range(5)), workers=1, backend="ray")
+    finally:
+        cloudpickle.unregister_pickle_by_value(fake_policies)
+        if ray.is_initialized():
+            ray.shutdown()
+    assert sorted(k[0] for k in done) == list(range(5))
+    assert [r["success"] for _, r in sorted(done.items())] == [True, False, True, False, True]
