@@ -1,6 +1,6 @@
 """``b2ff leaderboard``: every selection rule on the same held-out failure instances (issue 5, sec. 6).
 
-    b2ff leaderboard                                 # quick: 24 Object test instances, every rule + oracle
+    b2ff leaderboard                                 # quick: 12 Object test instances, every rule + oracle
     b2ff leaderboard --n 0 --suites Object Spatial   # whole test splits (150 instances per suite)
     b2ff leaderboard --rules no-fix fixed-current oracle --backend ray
 
@@ -44,7 +44,7 @@ class LeaderboardConfig:
     suites: tuple[str, ...] = ()  # default: every suite with a shipped reference checkpoint
     checkpoints: tuple[Path, ...] = ()  # reference-policy dirs, one per suite (default: the shipped ones)
     split: str = "test"  # instance split (test: held out; train: for choosing things)
-    n: int = 24  # instances per suite, balanced over failure types; 0: the whole split
+    n: int = 12  # instances per suite, balanced over failure types; 0: the whole split (150 on test)
     rules: tuple[str, ...] = ()  # default: every registered rule, then the oracle
     trigger: str = "controlled"
     seed: int = 0
@@ -227,7 +227,7 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
         from b2ff_policy.qualitative import write_qualitative
 
         summary["qualitative"] = write_qualitative(cfg, suites, ckpts, insts, rules, done, summary)
-        (cfg.out / "leaderboard.json").write_text(json.dumps(summary, indent=1) + "\n")
+        (cfg.out / "leaderboard.json").write_text(json.dumps(summary, indent=1, default=str) + "\n")
         _write_markdown(cfg, summary)
     print((cfg.out / "leaderboard.md").read_text())
     return summary
@@ -289,7 +289,7 @@ def report(
         "wall_seconds": round(wall_seconds, 1),
         "ran_instances": ran_instances,
     }
-    (cfg.out / "leaderboard.json").write_text(json.dumps(summary, indent=1) + "\n")
+    (cfg.out / "leaderboard.json").write_text(json.dumps(summary, indent=1, default=str) + "\n")
     _write_csv(cfg, summary)
     _write_markdown(cfg, summary)
     _plot(cfg, summary)

@@ -1,6 +1,6 @@
 """The leaderboard (issue 5): the same as ``b2ff leaderboard`` (see ``b2ff_policy/leaderboard.py``).
 
-python benchmarks/leaderboard.py                       # quick: 24 Object test instances
+python benchmarks/leaderboard.py                       # quick: 12 Object test instances
 python benchmarks/leaderboard.py --n 0 --out runs/leaderboard_full
 """
 
