@@ -175,9 +175,11 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
         items = []
         for inst in sorted(insts[s], key=lambda i: (i["task_id"], i["id"])):
             todo = tuple(r for r in rules if (ckpts[s], inst["id"], r, cfg.seed) not in done)
+            orow = done.get((ckpts[s], inst["id"], ORACLE, cfg.seed))
             if (
                 ORACLE in rules
-                and ORACLE not in todo
+                and orow is not None
+                and orow.get("labels")  # no labels: the episode ended before the trigger, no sample
                 and not oracle_data.has_sample(_oracle_path(cfg, s), inst["id"], cfg.seed)
             ):
                 todo = (*todo, ORACLE)  # its dataset sample is missing: rerun it
