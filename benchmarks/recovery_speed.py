@@ -2,8 +2,9 @@
 
 - wrapper overhead per chunk: ``RecoveryWrapper.step`` (nominal) vs ``policy.predict`` directly;
 - per trigger: candidate construction (with tail extension) + each rule's ``select``;
-- throughput: leaderboard instances (all rules + oracle) per hour with 1 vs 2 workers, and the
-  shared-prefix saving (sim steps executed vs independent episodes) of those runs.
+- throughput: leaderboard instances (all rules + oracle) per hour with 1 vs 2 workers, and with
+  shared-prefix branching off (each rule from reset; the oracle always branches): wall time and sim
+  steps executed vs independent episodes.
 
     python benchmarks/recovery_speed.py                     # writes runs/bench/recovery_speed.json
     python benchmarks/recovery_speed.py --throughput-n 0    # skip the (minutes-long) throughput part
@@ -101,8 +102,8 @@ def main(args: Args) -> None:
     # throughput: the same instances with 1 and 2 workers (fresh output dirs)
     if args.throughput_n > 0:
         tp = {}
-        for workers in (1, 2):
-            out = Path(f"runs/bench/recovery_speed_w{workers}")
+        for workers, branching in ((1, "auto"), (2, "auto"), (2, "off")):
+            out = Path(f"runs/bench/recovery_speed_w{workers}_{branching}")
             shutil.rmtree(out, ignore_errors=True)
             t0 = time.perf_counter()
             sm = run_leaderboard(
@@ -113,10 +114,11 @@ def main(args: Args) -> None:
                     out=out,
                     checkpoints=(args.checkpoint,),
                     suites=("Object",),
+                    branching=branching,
                 )
             )
             wall = time.perf_counter() - t0
-            tp[f"{workers}_workers"] = {
+            tp[f"{workers}_workers_branching_{branching}"] = {
                 "instances": args.throughput_n,
                 "rules": len(sm["rules"]),
                 "wall_s": round(wall, 1),
