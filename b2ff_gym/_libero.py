@@ -71,3 +71,20 @@ def make_raw_env(bddl_file: str, *, render: bool, camera_height: int = 128, came
         horizon=_RAW_HORIZON,
         ignore_done=True,
     )
+
+
+def fixture_xml_poses(robosuite_env: Any) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """(body id, pos, quat wxyz) of every fixture's root body as written in the model XML (MuJoCo's
+    defaults 0 0 0 / 1 0 0 0 where absent): where a freshly built model has them, before LIBERO's
+    reset moves them to their sampled placement."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(robosuite_env.model.get_xml())
+    out = []
+    for obj in robosuite_env.fixtures_dict.values():
+        body = root.find(f".//body[@name='{obj.root_body}']")
+        quat_s = body.get("quat") if body is not None else None
+        pos = np.array([float(v) for v in ((body.get("pos") if body is not None else None) or "0 0 0").split()])
+        quat = np.array([float(v) for v in (quat_s or "1 0 0 0").split()])
+        out.append((robosuite_env.sim.model.body_name2id(obj.root_body), pos, quat))
+    return out

@@ -141,6 +141,7 @@ class B2FFLiberoEnv(gym.Env):
         self._instruction = info["instruction"]
         e = self._raw.env
         model = e.sim.model._model
+        self._fixture_xml = _libero.fixture_xml_poses(e)
         self._obj_bodies = {n: inject.subtree_bodies(model, e.obj_body_id[n]) for n in self._meta["objects"]}
         self._obj_qpos_addr = {
             n: e.sim.model.get_joint_qpos_addr(e.objects_dict[n].joints[-1]) for n in self._meta["objects"]
@@ -159,6 +160,12 @@ class B2FFLiberoEnv(gym.Env):
         this way keeps the 50 standard init states held out for evaluation."""
         e = self._raw.env
         snapshot.restore(self._raw, self._base_snap)
+        # LIBERO's site-conditioned samplers ("on the stove", "in the top drawer") add a fixture's
+        # sampled position to its site's world position: right only while the fixture still sits at
+        # its XML pose, as in a freshly built model. Put the fixtures there first.
+        model = e.sim.model._model
+        for bid, pos, quat in self._fixture_xml:
+            model.body_pos[bid], model.body_quat[bid] = pos, quat
         state = np.random.get_state()  # LIBERO's samplers draw from numpy's global generator
         np.random.seed(seed)
         try:
@@ -166,6 +173,8 @@ class B2FFLiberoEnv(gym.Env):
         finally:
             np.random.set_state(state)
         e.sim.forward()
+        ids = [bid for bid, _, _ in self._fixture_xml]
+        self._sampled_fixtures = (ids, model.body_pos[ids].copy(), model.body_quat[ids].copy())
         return e.sim.get_state().flatten()
 
     @property
@@ -302,7 +311,11 @@ class B2FFLiberoEnv(gym.Env):
             init_state = self._sampled_init_state(int(placement_seed))
         else:
             init_state = _libero.init_states(self.suite.libero_name, task_id)[init_id]
-        snapshot.restore(self._raw, self._base_snap)
+        snapshot.restore(self._raw, self._base_snap)  # also the fixtures' standard placement
+        if placement_seed is not None:  # this episode's sampled fixture placement
+            ids, pos, quat = self._sampled_fixtures
+            model = self._raw.env.sim.model._model
+            model.body_pos[ids], model.body_quat[ids] = pos, quat
         self._raw.set_init_state(init_state)
         self._episode = {
             "init_state_id": None if init_id is None else int(init_id),

@@ -35,6 +35,9 @@ class SimSnapshot:
     observables: dict[str, tuple[Any, ...]]
     env_fields: dict[str, Any]
     extra: dict[str, Any] = field(default_factory=dict)  # owner's own bookkeeping (B2FFLiberoEnv)
+    # LIBERO places fixtures (stove, cabinet...) by writing model.body_pos / body_quat at reset
+    body_pos: np.ndarray | None = None
+    body_quat: np.ndarray | None = None
 
 
 def _is_plain(value: Any) -> bool:
@@ -71,6 +74,8 @@ def capture(raw_env: Any) -> SimSnapshot:
             for name, obs in env._observables.items()
         },
         env_fields={f: getattr(env, f) for f in _ENV_FIELDS},
+        body_pos=model.body_pos.copy(),
+        body_quat=model.body_quat.copy(),
     )
 
 
@@ -82,6 +87,9 @@ def restore(raw_env: Any, snap: SimSnapshot) -> None:
         raise ValueError("snapshot was taken on a different MuJoCo model (task)")
     mujoco.mj_setState(model, data, snap.mj_state, _STATE_SPEC)
     model.site_rgba[:] = snap.site_rgba
+    if snap.body_pos is not None:
+        model.body_pos[:] = snap.body_pos
+        model.body_quat[:] = snap.body_quat
     # Recompute kinematics for rendering, then set the state again: mj_forward re-normalises the
     # free-joint quaternions in qpos and rewrites the solver warm-start, and either would make the
     # restored branch differ from the original in the last bits.

@@ -142,3 +142,17 @@ def test_sampled_placements_keep_the_standard_init_states_held_out(tmp_path, cac
     assert only["attrs"]["placement_seed"] == PLACEMENT_SEED_BASE
     with pytest.raises(ValueError, match="other placement mode"):
         collect_demos(CollectConfig(**one))
+
+
+def test_sampled_placement_on_a_fixture_and_no_leak_into_standard_episodes(cached_env, tree_equal):
+    """Objects placed on fixtures (libero_spatial 7: a bowl on the stove) land there, as in LIBERO's
+    own init states, not at the fixture's offset counted twice (a bug seen here: the bowl ended next to
+    the robot base, and the expert failed 0/54); and a sampled episode's fixture placement does not
+    leak into later standard-init-state episodes of the same env."""
+    env = cached_env("B2FFLibero-Spatial-v0", obs_mode="state", task_id=7)
+    std, _ = env.reset(seed=0, options={"init_state_id": 0})
+    for seed in (100001, 100002):
+        o, _ = env.reset(seed=0, options={"placement_seed": seed})
+        assert np.linalg.norm(o["object_state"][:2] - std["object_state"][:2]) < 0.06  # bowl_1: on the stove
+    again, _ = env.reset(seed=0, options={"init_state_id": 0})
+    assert tree_equal(std, again)
