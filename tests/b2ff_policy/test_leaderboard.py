@@ -78,7 +78,9 @@ def test_real_short_leaderboard_run_and_resume(tmp_path):
     from b2ff_policy.leaderboard import run_leaderboard
     from b2ff_policy.oracle_data import label_mix, load_oracle_dataset
 
-    cfg = LeaderboardConfig(n=1, rules=("no-fix", "fixed-current", ORACLE), workers=1, qualitative=1, out=tmp_path)
+    cfg = LeaderboardConfig(
+        suites=("Object",), n=1, rules=("no-fix", "fixed-current", ORACLE), workers=1, qualitative=1, out=tmp_path
+    )
     sm = run_leaderboard(cfg)
     assert sm["instances"] == {"Object": 1} and sm["missing_rows"] == 0
     lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
