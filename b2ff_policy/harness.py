@@ -112,9 +112,13 @@ def _row(instance: dict[str, Any], rule: str, seed: int, run: _Run, **extra: Any
     }
 
 
+def instance_options(instance: dict[str, Any]) -> dict[str, Any]:
+    """``env.reset`` options that replay one committed failure instance."""
+    return {"instance": {k: instance[k] for k in ("suite", "task_id", "init_state_id", "failure")}}
+
+
 def _reset(env: Any, w: RecoveryWrapper, instance: dict[str, Any], seed: int) -> tuple[Observation, dict]:
-    opts = {"instance": {k: instance[k] for k in ("suite", "task_id", "init_state_id", "failure")}}
-    obs, info = env.reset(seed=seed, options=opts)
+    obs, info = env.reset(seed=seed, options=instance_options(instance))
     w.reset(info["instruction"], seed=seed)
     return obs, info
 

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from b2ff_policy.harness import ORACLE
+from b2ff_policy.harness import ORACLE, instance_options
 
 BAR = {"joint": (40, 170, 60), "action-only": (240, 140, 20)}
 
@@ -40,8 +40,7 @@ def _best_rule(summary: dict[str, Any], suite: str, rules: tuple[str, ...]) -> s
 def record_episode(env: Any, wrapper: Any, instance: dict[str, Any], seed: int) -> dict[str, Any]:
     """Replay one wrapped episode step by step (``env`` made with ``action_chunk=None`` and
     ``render_mode="rgb_array"``); frames with the mode bar, decision-point frames, outcome."""
-    opts = {"instance": {k: instance[k] for k in ("suite", "task_id", "init_state_id", "failure")}}
-    obs, info = env.reset(seed=seed, options=opts)
+    obs, info = env.reset(seed=seed, options=instance_options(instance))
     wrapper.reset(info["instruction"], seed=seed)
     frames, decisions = [], [env.render()]
     term = trunc = False
@@ -77,8 +76,7 @@ def _filmstrip(env, policy, inst, cfg, done, ckpt, summary, rules, ep, shown_rul
     from b2ff_policy.bank import BankConfig, FamiliarFutureBank
     from b2ff_policy.display import bank_filmstrip
 
-    opts = {"instance": {k: inst[k] for k in ("suite", "task_id", "init_state_id", "failure")}}
-    obs0, info = env.reset(seed=cfg.seed, options=opts)
+    obs0, info = env.reset(seed=cfg.seed, options=instance_options(inst))
     policy.reset(info["instruction"], seed=cfg.seed)
     bank = FamiliarFutureBank.build(policy, obs0, BankConfig().size)
     row = lambda r: done.get((ckpt, inst["id"], r, cfg.seed))  # noqa: E731
