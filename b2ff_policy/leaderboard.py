@@ -1,6 +1,6 @@
 """``b2ff leaderboard``: every selection rule on the same held-out failure instances (issue 5, sec. 6).
 
-    b2ff leaderboard                                 # quick: 12 Object test instances, every rule + oracle
+    b2ff leaderboard                                 # quick: 12 test instances over the shipped suites
     b2ff leaderboard --n 0 --suites Object Spatial   # whole test splits (150 instances per suite)
     b2ff leaderboard --rules no-fix fixed-current oracle --backend ray
 
@@ -44,7 +44,7 @@ class LeaderboardConfig:
     suites: tuple[str, ...] = ()  # default: every suite with a shipped reference checkpoint
     checkpoints: tuple[Path, ...] = ()  # reference-policy dirs, one per suite (default: the shipped ones)
     split: str = "test"  # instance split (test: held out; train: for choosing things)
-    n: int = 12  # instances per suite, balanced over failure types; 0: the whole split (150 on test)
+    n: int | None = None  # instances per suite, balanced over failure types; 0: the whole split (150 on test); None: quick, 12 in all split over the suites
     rules: tuple[str, ...] = ()  # default: every registered rule, then the oracle
     trigger: str = "controlled"
     seed: int = 0
@@ -62,12 +62,24 @@ class LeaderboardConfig:
             raise ValueError(f"backend {self.backend!r} is not one of {', '.join(BACKENDS)}")
         if self.branching not in BRANCHING:
             raise ValueError(f"branching {self.branching!r} is not one of {', '.join(BRANCHING)}")
-        if self.n < 0:
+        if self.n is not None and self.n < 0:
             raise ValueError(f"n must be >= 0, not {self.n}")
         for r in self.rules:
             if r != ORACLE:
                 make_rule(r)
         make_trigger(self.trigger)
+
+
+QUICK_TOTAL = 12  # the README main job: a few minutes on 2 cores
+
+
+def per_suite_n(n: int | None, n_suites: int) -> int:
+    """Instances per suite: ``n`` as given, or the quick default (QUICK_TOTAL split over the suites,
+    rounded down to whole failure-type rounds, at least one round)."""
+    if n is not None:
+        return n
+    rounds = max(1, QUICK_TOTAL // (len(TYPES) * max(1, n_suites)))
+    return rounds * len(TYPES)
 
 
 def default_rules() -> tuple[str, ...]:
@@ -164,7 +176,8 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     if cfg.checkpoints and len(cfg.checkpoints) != len(suites):
         raise ValueError(f"give one checkpoint per suite ({len(suites)}), not {len(cfg.checkpoints)}")
     ckpts = {s: str(c) for s, c in zip(suites, cfg.checkpoints or [shipped_checkpoint(s) for s in suites], strict=True)}
-    insts = {s: balanced(load_instances(s, cfg.split), cfg.n) for s in suites}
+    n = per_suite_n(cfg.n, len(suites))
+    insts = {s: balanced(load_instances(s, cfg.split), n) for s in suites}
     ecfg = EvalConfig(rules=rules, trigger=cfg.trigger, seed=cfg.seed, branching=cfg.branching)
     cfg.out.mkdir(parents=True, exist_ok=True)
     path = cfg.out / "episodes.jsonl"

@@ -9,7 +9,7 @@ import math
 import pytest
 
 from b2ff_policy.harness import ORACLE
-from b2ff_policy.leaderboard import LeaderboardConfig, balanced, mcnemar_exact, report, wilson
+from b2ff_policy.leaderboard import LeaderboardConfig, balanced, mcnemar_exact, per_suite_n, report, wilson
 
 
 def test_wilson_interval_known_values():
@@ -36,6 +36,13 @@ def test_balanced_interleaves_failure_types():
     got = balanced(insts, 4)
     assert [g["failure"]["type"] for g in got] == ["gripper_xy", "object_xy"] * 2
     assert len(balanced(insts, 0)) == 10  # 0: the whole split, recoverable only
+
+
+def test_quick_default_splits_twelve_instances_over_the_suites():
+    assert [per_suite_n(None, k) for k in (1, 2, 3, 4, 8)] == [12, 6, 3, 3, 3]  # whole type rounds, >= 1 each
+    assert per_suite_n(5, 4) == 5 and per_suite_n(0, 4) == 0  # an explicit n is per suite
+    with pytest.raises(ValueError, match="n must be"):
+        LeaderboardConfig(n=-1).validate()
 
 
 def test_report_counts_pairs_and_writes_every_file(tmp_path):
