@@ -44,7 +44,9 @@ class LeaderboardConfig:
     suites: tuple[str, ...] = ()  # default: every suite with a shipped reference checkpoint
     checkpoints: tuple[Path, ...] = ()  # reference-policy dirs, one per suite (default: the shipped ones)
     split: str = "test"  # instance split (test: held out; train: for choosing things)
-    n: int | None = None  # instances per suite, balanced over failure types; 0: the whole split (150 on test); None: quick, 12 in all split over the suites
+    # instances per suite, balanced over failure types; 0: the whole split (150 on test);
+    # None: quick, 12 in all split over the suites
+    n: int | None = None
     rules: tuple[str, ...] = ()  # default: every registered rule, then the oracle
     trigger: str = "controlled"
     seed: int = 0
