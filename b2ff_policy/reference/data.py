@@ -34,8 +34,22 @@ class DemoArrays:
     n_demos: int
     placements: str = "init-states"  # how the demos' start states were drawn (collect-demos --placements)
 
-    def sample(self, rng: np.random.Generator, batch: int, chunk: int, max_k: int) -> dict[str, NDArray[Any]]:
-        """A batch of (x_t, x_{t+L}, goal x_{t+kL}, a_{t:t+L}, task)."""
+    def sample(
+        self,
+        rng: np.random.Generator,
+        batch: int,
+        chunk: int,
+        max_k: int,
+        shift_xy: float = 0.0,
+        xy_masks: NDArray[np.float32] | None = None,
+    ) -> dict[str, NDArray[Any]]:
+        """A batch of (x_t, x_{t+L}, goal x_{t+kL}, a_{t:t+L}, task).
+
+        ``shift_xy`` > 0: translation augmentation. Each sample's scene (eef and objects, in x_t, x_{t+L}
+        and the goal alike) moves by one uniform table-plane offset in [-shift_xy, shift_xy]^2;
+        ``xy_masks`` (n_tasks, 2, F) from ``features.world_xy_masks`` says which features move. Delta-eef
+        actions and object-eef offsets are unchanged by it, so the policy cannot lean on where things
+        are in the world, only on where they are relative to the gripper."""
         i = rng.integers(0, len(self.x), batch)
         last = self.end[i] - 1
         nxt = np.minimum(i + chunk, last)
@@ -47,7 +61,15 @@ class DemoArrays:
         pad = np.zeros_like(a)
         pad[..., 6] = self.actions[last, 6][:, None]  # hold the gripper, do not move the arm
         a = np.where(inside[..., None], a, pad)
-        return {"x": self.x[i], "next": self.x[nxt], "goal": self.x[goal], "actions": a, "task": self.task[i]}
+        x, x_next, x_goal = self.x[i], self.x[nxt], self.x[goal]
+        if shift_xy > 0:
+            if xy_masks is None:
+                raise ValueError("shift_xy needs xy_masks")
+            d = rng.uniform(-shift_xy, shift_xy, (batch, 2)).astype(np.float32)
+            m = xy_masks[self.task[i]]  # (B, 2, F)
+            shift = d[:, 0:1] * m[:, 0] + d[:, 1:2] * m[:, 1]
+            x, x_next, x_goal = x + shift, x_next + shift, x_goal + shift
+        return {"x": x, "next": x_next, "goal": x_goal, "actions": a, "task": self.task[i]}
 
 
 def load_suite_demos(path: Path, spec: FeatureSpec, task_counts: dict[int, tuple[int, int]]) -> DemoArrays:

@@ -108,6 +108,18 @@ class FeatureSpec:
         return state.astype(np.float32), np.concatenate(obj).astype(np.float32)
 
 
+def world_xy_masks(spec: FeatureSpec, n_objects: int) -> NDArray[np.float32]:
+    """(2, dim) 0/1 masks of the world-frame x and y features of a task with ``n_objects`` objects:
+    the eef position and each used slot's object position (relative offsets, rotations and padded slots
+    stay out). A common table-plane translation of the scene adds ``d[0] * m[0] + d[1] * m[1]``."""
+    m = np.zeros((2, spec.dim), np.float32)
+    for axis in (0, 1):
+        m[axis, axis] = 1
+        for k in range(n_objects):
+            m[axis, ROBOT_DIM + SLOT_DIM * k + axis] = 1
+    return m
+
+
 def action_feature_mask(dim: int, n_slots: int, mode: str) -> NDArray[np.float32]:
     """(dim,) 0/1 mask of the features the action head reads, for one ``ACTION_FEATURES`` mode.
 

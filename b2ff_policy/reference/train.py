@@ -35,6 +35,7 @@ class TrainConfig:
     weight_decay: float = 1e-4
     hindsight_k: int = 1  # action-head goals x_{t+kL}, k uniform in 1..K (1: the next chunk only)
     action_features: str = "both"  # both | absolute | relative: what the action head reads (features.py)
+    shift_xy: float = 0.0  # translation augmentation (m): scene moved by U(+-shift_xy) in x, y per sample
     hidden: int = 256  # MLP width
     depth: int = 3  # hidden layers per head
     chunk_length: int = 10  # L
@@ -50,6 +51,8 @@ class TrainConfig:
             raise ValueError(f"action_features {self.action_features!r} is not one of {', '.join(ACTION_FEATURES)}")
         if self.hindsight_k < 1:
             raise ValueError(f"hindsight_k must be >= 1, not {self.hindsight_k}")
+        if not self.shift_xy >= 0:
+            raise ValueError(f"shift_xy must be >= 0, not {self.shift_xy}")
         cfg = self
         if self.preset == "debug":
             cfg = dataclasses.replace(cfg, steps=2, batch=32, hidden=32, depth=1)
@@ -111,13 +114,19 @@ def train_policy(cfg: TrainConfig) -> Path:
     nxt = data.x[np.minimum(np.arange(len(data.x)) + cfg.chunk_length, data.end - 1)]
     dsd = torch.from_numpy(nxt - data.x).std(0)
     net.dsd.copy_(torch.where(dsd > 1e-6, dsd, torch.ones_like(dsd)))
+    from b2ff_policy.reference.features import world_xy_masks
+
+    xy_masks = np.stack([world_xy_masks(spec, counts[t][0]) for t in range(len(instructions))])
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + np.cos(np.pi * min(s, cfg.steps) / cfg.steps)))
     t0 = time.perf_counter()
     bar = tqdm(range(cfg.steps), desc=f"train {name}", unit="step", disable=cfg.steps < 50)
     losses: dict[str, float] = {}
     for step in bar:
-        b = {k: torch.from_numpy(v) for k, v in data.sample(rng, cfg.batch, cfg.chunk_length, cfg.hindsight_k).items()}
+        b = {
+            k: torch.from_numpy(v)
+            for k, v in data.sample(rng, cfg.batch, cfg.chunk_length, cfg.hindsight_k, cfg.shift_xy, xy_masks).items()
+        }
         pred_next = net.future(b["x"], b["task"])
         l_fut = (((pred_next - b["next"]) / net.dsd) ** 2).mean()
         l_act = ((net.actions(b["x"], b["goal"], b["task"]) - b["actions"]) ** 2).mean()

@@ -158,3 +158,26 @@ def test_relative_action_features_ignore_a_common_translation():
             a1 = net.actions(torch.from_numpy(x1), torch.from_numpy(x1 + 0.01), task)
             a2 = net.actions(torch.from_numpy(x2), torch.from_numpy(x2 + 0.01), task)
         assert torch.allclose(a1, a2, atol=1e-6) == same, mode
+
+
+def test_translation_augmentation_moves_world_xy_only(tmp_path):
+    from b2ff_policy.reference.data import load_suite_demos
+    from b2ff_policy.reference.features import world_xy_masks
+
+    _fake_suite_file(tmp_path / "Object.hdf5")
+    spec, counts, _ = suite_layout("Object")
+    data = load_suite_demos(tmp_path / "Object.hdf5", spec, counts)
+    masks = np.stack([world_xy_masks(spec, 1) for _ in range(2)])  # the fake demos hold one object
+    plain = data.sample(np.random.default_rng(3), 64, 10, 1)
+    moved = data.sample(np.random.default_rng(3), 64, 10, 1, shift_xy=0.05, xy_masks=masks)
+    np.testing.assert_array_equal(plain["actions"], moved["actions"])
+    d = moved["x"] - plain["x"]
+    assert np.abs(d[:, 0:2]).max() > 0.01 and np.abs(d).max() <= 0.05 + 1e-6
+    for key in ("x", "next", "goal"):  # one offset per sample, shared by the three and by eef / object
+        dk = moved[key] - plain[key]
+        np.testing.assert_allclose(dk[:, 0:2], d[:, 0:2], atol=1e-6)
+        np.testing.assert_allclose(dk[:, 11:13], d[:, 0:2], atol=1e-6)
+        others = np.delete(dk, [0, 1, 11, 12], axis=1)
+        assert np.abs(others).max() < 1e-6  # z, rotations, object - eef offsets, padded slots unchanged
+    with pytest.raises(ValueError, match="shift_xy must be"):
+        TrainConfig(shift_xy=-1.0).resolved()
