@@ -88,13 +88,14 @@ class ReferencePolicy:
         t = self._task()
         n_obj, n_j = self.task_counts[t]
         obj = np.asarray(obs["object_state"], np.float32)
-        if obj.shape[-1] == 7 * self.spec.n_slots + self.spec.n_joints and self.spec.n_slots != n_obj:
-            # padded layout (env made without task_id): objects, empty slots, then the joints
+        exact, padded = 7 * n_obj + n_j, 7 * self.spec.n_slots + self.spec.n_joints
+        if obj.shape[-1] == padded != exact:
+            # padded layout (env made without task_id): objects, empty slots, the joints, empty joints
             obj = np.concatenate([obj[: 7 * n_obj], obj[7 * self.spec.n_slots : 7 * self.spec.n_slots + n_j]])
-        elif obj.shape[-1] != 7 * n_obj + n_j:
+        elif obj.shape[-1] != exact:
             raise ValueError(
-                f"object_state has {obj.shape[-1]} values; task {t} of {self.suite} expects {7 * n_obj + n_j} "
-                f"(or {7 * self.spec.n_slots + self.spec.n_joints} padded)"
+                f"object_state has {obj.shape[-1]} values; task {t} of {self.suite} expects {exact} "
+                f"(or {padded} padded)"
             )
         return self.spec(obs["state"], obj, n_obj, n_j)[0]
 

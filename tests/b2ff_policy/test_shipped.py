@@ -34,3 +34,21 @@ def test_shipped_checkpoint_conforms_and_solves_a_held_out_episode(cached_env, s
     assert report["feature_dim"] == p.feature_dim
     ep = run_policy_episode(env, p, {"init_state_id": 0})
     assert ep["success"], f"{suite} task {EASY_TASK[suite]} ended after {ep['steps']} steps"
+
+
+@pytest.mark.parametrize("suite", SHIPPED)
+def test_padded_and_exact_object_state_give_the_same_features(suite):
+    """An env made without task_id pads object_state to the suite layout (slots, then joints); every
+    task of every shipped checkpoint reads it, including a task with all the slots but fewer joints."""
+    p = ReferencePolicy.load(CHECKPOINTS / suite)
+    rng = np.random.default_rng(0)
+    ns, nj = p.spec.n_slots, p.spec.n_joints
+    for t, instruction in enumerate(p.instructions):
+        p.reset(instruction)
+        n_obj, n_j = p.task_counts[t]
+        exact = rng.normal(size=7 * n_obj + n_j).astype(np.float32)
+        padded = np.zeros(7 * ns + nj, np.float32)
+        padded[: 7 * n_obj], padded[7 * ns : 7 * ns + n_j] = exact[: 7 * n_obj], exact[7 * n_obj :]
+        state = rng.normal(size=16).astype(np.float32)
+        f_exact = p.features({"state": state, "object_state": exact})
+        np.testing.assert_array_equal(f_exact, p.features({"state": state, "object_state": padded}))
