@@ -16,7 +16,15 @@ from gymnasium import spaces
 
 from b2ff_gym import _libero, inject, snapshot
 from b2ff_gym.failures import FAILURE_BINS, FAILURE_TYPES, OBJECT_TYPES, FailureSpec, in_bin, parse_failure
-from b2ff_gym.suites import NUM_SETTLE_STEPS, SETTLE_ACTION, get_suite, num_tasks, suite_max_counts, task_meta
+from b2ff_gym.suites import (
+    NUM_SETTLE_STEPS,
+    SETTLE_ACTION,
+    get_suite,
+    num_tasks,
+    suite_max_counts,
+    task_meta,
+    unpad_object_state,
+)
 
 OBS_MODES = ("rgb+state", "state", "rgb")
 RESET_KEYS = ("task_id", "init_state_id", "placement_seed", "failure", "instance")
@@ -427,10 +435,7 @@ class B2FFLiberoEnv(gym.Env):
             raise ValueError(
                 f"state must have 16 values (eef pos, eef quat xyzw, gripper 2, arm joints 7), not {state.shape}"
             )
-        if obj.shape[0] == self.n_object_slots * POSE_DIM + self.n_joint_slots and self.n_object_slots != n_obj:
-            obj = np.concatenate([obj[: n_obj * POSE_DIM], obj[self.n_object_slots * POSE_DIM :][:n_j]])
-        if obj.shape[0] != n_obj * POSE_DIM + n_j:
-            raise ValueError(f"object_state has {obj.shape[0]} values; this task needs {n_obj * POSE_DIM + n_j}")
+        obj = unpad_object_state(obj, n_obj, n_j, self.n_object_slots, self.n_joint_slots)
         e = self._raw.env
         model, data = e.sim.model._model, e.sim.data._data
         robot = e.robots[0]

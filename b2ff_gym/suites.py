@@ -77,6 +77,21 @@ def suite_max_counts(suite: str) -> tuple[int, int]:
     return max(len(t["objects"]) for t in tasks), max(len(t["articulation_joints"]) for t in tasks)
 
 
+def unpad_object_state(obj: Any, n_objects: int, n_joints: int, n_slots: int, n_joint_slots: int) -> Any:
+    """A task's exact ``object_state`` (7 * n_objects + n_joints,) from either that or the suite-padded
+    layout an env made without ``task_id`` returns (n_slots object slots, then n_joint_slots joints,
+    empty ones zero). Raises ValueError for any other size."""
+    import numpy as np
+
+    obj = np.asarray(obj)
+    exact, padded = 7 * n_objects + n_joints, 7 * n_slots + n_joint_slots
+    if obj.shape[-1] == padded != exact:
+        return np.concatenate([obj[..., : 7 * n_objects], obj[..., 7 * n_slots : 7 * n_slots + n_joints]], axis=-1)
+    if obj.shape[-1] != exact:
+        raise ValueError(f"object_state has {obj.shape[-1]} values; this task needs {exact} (or {padded} padded)")
+    return obj
+
+
 def build_meta() -> dict[str, list[dict[str, Any]]]:
     """Read every task's metadata from LIBERO (builds each model once: ~3 s a task)."""
     from b2ff_gym._libero import make_raw_env, task_info

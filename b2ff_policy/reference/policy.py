@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from b2ff_gym.suites import unpad_object_state
 from b2ff_policy.protocol import ActionChunk, Milestone
 from b2ff_policy.reference.features import FeatureSpec
 
@@ -87,16 +88,12 @@ class ReferencePolicy:
         """(F,) features of an env observation (exact or suite-padded ``object_state``)."""
         t = self._task()
         n_obj, n_j = self.task_counts[t]
-        obj = np.asarray(obs["object_state"], np.float32)
-        exact, padded = 7 * n_obj + n_j, 7 * self.spec.n_slots + self.spec.n_joints
-        if obj.shape[-1] == padded != exact:
-            # padded layout (env made without task_id): objects, empty slots, the joints, empty joints
-            obj = np.concatenate([obj[: 7 * n_obj], obj[7 * self.spec.n_slots : 7 * self.spec.n_slots + n_j]])
-        elif obj.shape[-1] != exact:
-            raise ValueError(
-                f"object_state has {obj.shape[-1]} values; task {t} of {self.suite} expects {exact} "
-                f"(or {padded} padded)"
+        try:
+            obj = unpad_object_state(
+                np.asarray(obs["object_state"], np.float32), n_obj, n_j, self.spec.n_slots, self.spec.n_joints
             )
+        except ValueError as err:
+            raise ValueError(f"task {t} of {self.suite}: {err}") from None
         return self.spec(obs["state"], obj, n_obj, n_j)[0]
 
     def milestone_from_obs(self, obs: dict[str, NDArray[Any]]) -> Milestone:

@@ -88,3 +88,24 @@ def test_instance_splits_balanced_and_disjoint(suite):
     lo, hi = SUITES[suite].failure_step_range
     assert all(lo <= i["failure"]["step"] <= hi for i in test + train)
     assert len({i["id"] for i in test + train}) == 250
+
+
+def test_unpad_object_state_of_every_task_layout():
+    """Slots then joints, each padded: a task with all the slots but fewer joints included."""
+    import numpy as np
+
+    from b2ff_gym.suites import SUITES, suite_max_counts, task_meta, unpad_object_state
+
+    rng = np.random.default_rng(0)
+    for suite in SUITES:
+        ns, nj = suite_max_counts(suite)
+        for t in range(10):
+            m = task_meta(suite, t)
+            n_obj, n_j = len(m["objects"]), len(m["articulation_joints"])
+            exact = rng.normal(size=7 * n_obj + n_j)
+            padded = np.zeros(7 * ns + nj)
+            padded[: 7 * n_obj], padded[7 * ns : 7 * ns + n_j] = exact[: 7 * n_obj], exact[7 * n_obj :]
+            np.testing.assert_array_equal(unpad_object_state(padded, n_obj, n_j, ns, nj), exact)
+            np.testing.assert_array_equal(unpad_object_state(exact, n_obj, n_j, ns, nj), exact)
+    with pytest.raises(ValueError, match="needs 9"):
+        unpad_object_state(np.zeros(10), 1, 2, 3, 2)
