@@ -53,7 +53,7 @@ class LeaderboardConfig:
     branching: str = "auto"  # shared-prefix branching: auto (deterministic policies) | on | off
     workers: int = 2
     backend: str = "process"  # process | ray
-    qualitative: int = 1  # instances shown as a bank filmstrip + MP4s (0: none)
+    qualitative: int = 1  # instances per suite shown as a bank filmstrip + MP4s (0: none)
     out: Path = Path("runs/leaderboard")
 
     def validate(self) -> None:
