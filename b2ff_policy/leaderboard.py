@@ -72,7 +72,7 @@ class LeaderboardConfig:
         make_trigger(self.trigger)
 
 
-QUICK_TOTAL = 12  # the README main job: a few minutes on 2 cores
+QUICK_TOTAL = 12  # the README main job: about 9 min on 2 cores with four suites
 
 
 def per_suite_n(n: int | None, n_suites: int) -> int:
