@@ -22,17 +22,29 @@ def test_every_shipped_checkpoint_has_an_easy_task_here():
 
 
 @pytest.mark.parametrize("suite", SHIPPED)
-def test_shipped_checkpoint_conforms_and_solves_a_held_out_episode(cached_env, suite):
-    """Trained on sampled placements only, so init state 0 is held out; deterministic rollout."""
+def test_shipped_checkpoint_conforms_and_solves_a_held_out_episode(suite):
+    """Trained on sampled placements only, so init state 0 is held out; deterministic rollout. The env is
+    closed after the test, not cached: one per suite would hold GBs for the rest of the session."""
+    import gymnasium as gym
+
     p = ReferencePolicy.load(CHECKPOINTS / suite)
     assert p.meta["data"]["placements"] == "sampled"  # the 50 standard init states were never trained on
     assert p.meta["suite"] == suite
-    env = cached_env(f"B2FFLibero-{suite}-v0", obs_mode="state", task_id=EASY_TASK[suite], action_chunk=p.chunk_length)
-    obs0, info = env.reset(seed=0, options={"init_state_id": 0})
-    obs1, *_ = env.step(np.zeros((p.chunk_length, 7), np.float32))
-    report = check_foresight_policy(p, [obs0, obs1], info["instruction"])
-    assert report["feature_dim"] == p.feature_dim
-    ep = run_policy_episode(env, p, {"init_state_id": 0})
+    env = gym.make(
+        f"B2FFLibero-{suite}-v0",
+        disable_env_checker=True,
+        obs_mode="state",
+        task_id=EASY_TASK[suite],
+        action_chunk=p.chunk_length,
+    )
+    try:
+        obs0, info = env.reset(seed=0, options={"init_state_id": 0})
+        obs1, *_ = env.step(np.zeros((p.chunk_length, 7), np.float32))
+        report = check_foresight_policy(p, [obs0, obs1], info["instruction"])
+        assert report["feature_dim"] == p.feature_dim
+        ep = run_policy_episode(env, p, {"init_state_id": 0})
+    finally:
+        env.close()
     assert ep["success"], f"{suite} task {EASY_TASK[suite]} ended after {ep['steps']} steps"
 
 
