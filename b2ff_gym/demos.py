@@ -82,11 +82,18 @@ def collect_episode(
     With ``noise_std > 0`` the executed arm action is the expert's plus N(0, std^2) (gripper untouched)
     and the label is the expert's clean action (DART, Laskey et al. 2017).
     """
-    from b2ff_gym.expert import ScriptedExpert
-
-    rng = np.random.default_rng(seed)
     start = {"init_state_id": init_state_id} if placement_seed is None else {"placement_seed": placement_seed}
     obs, info = env.reset(seed=seed, options={"task_id": task_id, **start})
+    return record_expert(env, obs, info, noise_std=noise_std, rng=np.random.default_rng(seed))
+
+
+def record_expert(
+    env: Any, obs: dict[str, Any], info: dict[str, Any], *, noise_std: float, rng: np.random.Generator
+) -> dict[str, Any]:
+    """Let a fresh expert finish the episode from the env's current state (a reset, or a restored
+    mid-episode snapshot: expert takeover); record every step as in ``collect_episode``."""
+    from b2ff_gym.expert import ScriptedExpert
+
     raw = env.unwrapped.raw_env
     expert = ScriptedExpert(env)
     rec: dict[str, list[Any]] = {k: [] for k in ("actions", "executed_actions", "states", "state", "object_state")}
@@ -106,8 +113,8 @@ def collect_episode(
         rec["rewards"].append(r)
         rec["dones"].append(term)
     out = {
-        "actions": np.asarray(rec["actions"], np.float32),
-        "executed_actions": np.asarray(rec["executed_actions"], np.float32),
+        "actions": np.asarray(rec["actions"], np.float32).reshape(-1, 7),
+        "executed_actions": np.asarray(rec["executed_actions"], np.float32).reshape(-1, 7),
         "states": np.asarray(rec["states"], np.float64),
         "obs/state": np.asarray(rec["state"], np.float32),
         "obs/object_state": np.asarray(rec["object_state"], np.float32),
@@ -115,6 +122,20 @@ def collect_episode(
         "dones": np.asarray(rec["dones"], np.bool_),
     }
     return {"arrays": out, "success": bool(term), "steps": len(rec["actions"]), "instruction": info["instruction"]}
+
+
+def write_demos(path: Path, demos: list[tuple[str, dict[str, Any], dict[str, Any]]]) -> None:
+    """Demo groups ``(key, datasets, attributes)`` as one shard file, written atomically."""
+
+    def fill(f: Any) -> None:
+        for key, arrays, attrs in demos:
+            g = f.create_group(key)
+            for k, v in arrays.items():
+                g.create_dataset(k, data=v)
+            for k, v in attrs.items():
+                g.attrs[k] = v
+
+    _write_h5_atomic(path, fill)
 
 
 def _write_h5_atomic(path: Path, fill: Any) -> None:
@@ -174,18 +195,10 @@ def _collect_job(job: dict[str, Any]) -> list[dict[str, Any]]:
             "instruction": ep["instruction"],
         }
         if ep["success"]:
-
-            def fill(f: Any, ep: dict[str, Any] = ep, summary: dict[str, Any] = summary, key: str = key) -> None:
-                g = f.create_group(key)
-                for k, v in ep["arrays"].items():
-                    g.create_dataset(k, data=v)
-                for k in ("task_id", "init_state_id", "noise_std", "seed", "instruction"):
-                    g.attrs[k] = summary[k]
-                ps = summary["placement_seed"]
-                g.attrs["placement_seed"] = -1 if ps is None else ps
-                g.attrs["num_samples"] = ep["steps"]
-
-            _write_h5_atomic(d / f"{key}.hdf5", fill)
+            attrs = {k: summary[k] for k in ("task_id", "init_state_id", "noise_std", "seed", "instruction")}
+            ps = summary["placement_seed"]
+            attrs.update(placement_seed=-1 if ps is None else ps, num_samples=ep["steps"])
+            write_demos(d / f"{key}.hdf5", [(key, ep["arrays"], attrs)])
         # the sidecar is written last: its presence means the attempt is complete
         tmp = d / f"{key}.json.tmp"
         tmp.write_text(json.dumps(summary))

@@ -11,11 +11,18 @@ import tyro
 from b2ff_gym.cli import COMMANDS, dispatch
 from b2ff_policy.display import ShowBankConfig
 from b2ff_policy.leaderboard import LeaderboardConfig
+from b2ff_policy.reference.dagger import TakeoverConfig
 from b2ff_policy.reference.train import TrainConfig
 
 
 def main() -> None:
-    commands = {**COMMANDS, "train-policy": TrainConfig, "show-bank": ShowBankConfig, "leaderboard": LeaderboardConfig}
+    commands = {
+        **COMMANDS,
+        "train-policy": TrainConfig,
+        "collect-takeovers": TakeoverConfig,
+        "show-bank": ShowBankConfig,
+        "leaderboard": LeaderboardConfig,
+    }
     cmd = tyro.extras.subcommand_cli_from_dict(commands, prog="b2ff")
     if dispatch(cmd):
         return
@@ -23,6 +30,10 @@ def main() -> None:
         from b2ff_policy.reference.train import train_policy
 
         train_policy(cmd)
+    elif isinstance(cmd, TakeoverConfig):
+        from b2ff_policy.reference.dagger import collect_takeovers
+
+        collect_takeovers(cmd)
     elif isinstance(cmd, LeaderboardConfig):
         from b2ff_policy.leaderboard import run_leaderboard
 

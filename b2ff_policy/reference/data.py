@@ -109,3 +109,25 @@ def load_suite_demos(path: Path, spec: FeatureSpec, task_counts: dict[int, tuple
         n_demos=len(keys),
         placements=placements,
     )
+
+
+def concat_demos(parts: list[DemoArrays]) -> DemoArrays:
+    """Several suite files' demos as one set (rows re-offset); ``placements`` joins the parts' modes."""
+    if len(parts) == 1:
+        return parts[0]
+    offsets = np.cumsum([0] + [len(p.x) for p in parts[:-1]])
+    instructions: dict[int, str] = {}
+    for p in parts:
+        for t, s in p.instructions.items():
+            if instructions.setdefault(t, s) != s:
+                raise ValueError(f"task {t} has two instructions in the demo files: {instructions[t]!r} vs {s!r}")
+    return DemoArrays(
+        x=np.concatenate([p.x for p in parts]),
+        actions=np.concatenate([p.actions for p in parts]),
+        task=np.concatenate([p.task for p in parts]),
+        start=np.concatenate([p.start + o for p, o in zip(parts, offsets, strict=True)]),
+        end=np.concatenate([p.end + o for p, o in zip(parts, offsets, strict=True)]),
+        instructions=instructions,
+        n_demos=sum(p.n_demos for p in parts),
+        placements="+".join(dict.fromkeys(p.placements for p in parts)),
+    )

@@ -28,6 +28,9 @@ class TrainConfig:
     suite: str = "Object"  # Object, Spatial, Goal or Long
     preset: str = "default"  # "debug": 2 steps, tiny batch (CI smoke test)
     demos: Path = Path("runs/demos")  # where <suite>.hdf5 from `b2ff collect-demos` lives
+    # more demo dirs holding <suite>.hdf5 in the same layout, trained on beside `demos` (e.g. the
+    # expert-takeover demos of `b2ff collect-takeovers`)
+    extra_demos: tuple[Path, ...] = ()
     out: Path | None = None  # checkpoint dir (default: runs/policy/<suite>)
     steps: int = 10000  # optimiser steps
     batch: int = 256  # samples per step
@@ -85,14 +88,14 @@ def train_policy(cfg: TrainConfig) -> Path:
     from tqdm import tqdm
 
     from b2ff_gym.suites import get_suite
-    from b2ff_policy.reference.data import load_suite_demos
+    from b2ff_policy.reference.data import concat_demos, load_suite_demos
     from b2ff_policy.reference.model import ForesightNet, ModelConfig
 
     cfg = cfg.resolved()
     assert cfg.out is not None
     name = get_suite(cfg.suite).name
     spec, counts, instructions = suite_layout(name)
-    data = load_suite_demos(cfg.demos / f"{name}.hdf5", spec, counts)
+    data = concat_demos([load_suite_demos(d / f"{name}.hdf5", spec, counts) for d in (cfg.demos, *cfg.extra_demos)])
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng(cfg.seed)
@@ -147,7 +150,7 @@ def train_policy(cfg: TrainConfig) -> Path:
         "features": dataclasses.asdict(spec),
         "task_counts": {str(t): list(c) for t, c in counts.items()},
         "instructions": instructions,
-        "train": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(cfg).items()},
+        "train": json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
         "data": {"demos": data.n_demos, "steps": int(len(data.x)), "placements": data.placements},
         "final_losses": losses,
         "train_seconds": round(time.perf_counter() - t0, 1),

@@ -1,0 +1,81 @@
+"""Expert-takeover demos (``b2ff collect-takeovers``): real policy rollout, expert finishes, resumable file."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from b2ff_policy.reference.data import DemoArrays, concat_demos  # noqa: E402
+from b2ff_policy.reference.train import suite_layout  # noqa: E402
+
+
+def _arrays(n_rows: list[int], task: int, placements: str) -> DemoArrays:
+    x, start, end, row = [], [], [], 0
+    for n in n_rows:
+        x.append(np.full((n, 3), float(row), np.float32))
+        start += [row] * n
+        end += [row + n] * n
+        row += n
+    return DemoArrays(
+        x=np.concatenate(x),
+        actions=np.zeros((row, 7), np.float32),
+        task=np.full(row, task),
+        start=np.array(start),
+        end=np.array(end),
+        instructions={task: f"task {task}"},
+        n_demos=len(n_rows),
+        placements=placements,
+    )
+
+
+def test_concat_demos_keeps_every_sample_inside_its_own_demo():
+    a, b = _arrays([5, 3], 0, "sampled"), _arrays([4], 1, "takeover")
+    c = concat_demos([a, b])
+    assert c.n_demos == 3 and len(c.x) == 12 and c.placements == "sampled+takeover"
+    assert c.start[8] == 8 and c.end[8] == 12 and c.end[0] == 5  # b's rows re-offset past a's
+    batch = c.sample(np.random.default_rng(0), 256, chunk=4, max_k=3)
+    # a sample's future rows come from its own demo: the feature value there is the demo's first row
+    assert np.array_equal(batch["next"][:, 0], batch["x"][:, 0]) and np.array_equal(batch["goal"], batch["x"])
+    with pytest.raises(ValueError, match="two instructions"):
+        concat_demos([b, dataclasses.replace(b, instructions={1: "other"})])
+
+
+def test_takeover_from_a_policy_state_is_a_demo_the_trainer_reads(tmp_path):
+    """One real Object rollout of the shipped policy; the expert takes over mid-episode and finishes."""
+    from b2ff_policy.reference.dagger import TakeoverConfig, collect_takeovers
+    from b2ff_policy.reference.data import load_suite_demos
+
+    cfg = TakeoverConfig(
+        suite="Object", tasks=(2,), rollouts=1, takeovers=1, from_successes=True, workers=1, out=tmp_path
+    )
+    path = collect_takeovers(cfg)
+    (summary_file,) = (tmp_path / "shards" / "Object").glob("rollout_*.json")
+    summary = json.loads(summary_file.read_text())
+    (tk,) = summary["takeovers"]
+    assert tk["decision_point"] >= 1 and tk["success"], summary  # the expert finishes from a policy state
+    spec, counts, _ = suite_layout("Object")
+    data = load_suite_demos(path, spec, counts)
+    assert data.n_demos == 1 and len(data.x) == tk["steps"] and data.placements == "takeover"
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        (g,) = f["data"].values()
+        assert g.attrs["takeover_step"] == tk["start_step"] > 0
+        states = g["states"][()]
+        # the demo starts where the policy left the scene: sim time already runs, the arm moved away
+        assert states[0][0] > 0 and not np.allclose(g["obs/state"][0][:3], g["obs/state"][-1][:3])
+        assert np.abs(g["actions"][()]).max() <= 1.0
+    stamp = summary_file.stat().st_mtime_ns
+    assert load_suite_demos(collect_takeovers(cfg), spec, counts).n_demos == 1  # resume: nothing redone
+    assert summary_file.stat().st_mtime_ns == stamp
+    with pytest.raises(ValueError, match="another checkpoint"):
+        collect_takeovers(
+            TakeoverConfig(
+                suite="Object", checkpoint=tmp_path / "other", tasks=(2,), rollouts=1, workers=1, out=tmp_path
+            )
+        )
