@@ -77,7 +77,10 @@ def load_suite_demos(path: Path, spec: FeatureSpec, task_counts: dict[int, tuple
     import h5py
 
     if not path.exists():
-        raise FileNotFoundError(f"{path} not found: run `b2ff collect-demos` first (the README says how)")
+        raise FileNotFoundError(
+            f"{path} not found: run `b2ff collect-demos` (takeover demos: `b2ff collect-takeovers`) first; "
+            "the README says how"
+        )
     xs, acts, tasks, starts, ends = [], [], [], [], []
     instructions: dict[int, str] = {}
     row = 0

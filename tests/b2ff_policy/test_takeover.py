@@ -79,3 +79,20 @@ def test_takeover_from_a_policy_state_is_a_demo_the_trainer_reads(tmp_path):
                 suite="Object", checkpoint=tmp_path / "other", tasks=(2,), rollouts=1, workers=1, out=tmp_path
             )
         )
+
+
+def test_train_policy_reads_extra_demo_dirs(tmp_path):
+    from test_reference import _fake_suite_file
+
+    from b2ff_policy.reference.train import TrainConfig, train_policy
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    _fake_suite_file(tmp_path / "a" / "Object.hdf5", demos=3)
+    _fake_suite_file(tmp_path / "b" / "Object.hdf5", demos=2)
+    cfg = TrainConfig(suite="Object", preset="debug", demos=tmp_path / "a", extra_demos=(tmp_path / "b",))
+    out = train_policy(dataclasses.replace(cfg, out=tmp_path / "ckpt"))
+    meta = json.loads((out / "config.json").read_text())
+    assert meta["data"]["demos"] == 6 + 4 and meta["train"]["extra_demos"] == [str(tmp_path / "b")]
+    with pytest.raises(FileNotFoundError, match="collect-demos"):
+        train_policy(dataclasses.replace(cfg, extra_demos=(tmp_path / "missing",), out=tmp_path / "c2"))
