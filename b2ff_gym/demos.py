@@ -88,14 +88,21 @@ def collect_episode(
 
 
 def record_expert(
-    env: Any, obs: dict[str, Any], info: dict[str, Any], *, noise_std: float, rng: np.random.Generator
+    env: Any,
+    obs: dict[str, Any],
+    info: dict[str, Any],
+    *,
+    noise_std: float,
+    rng: np.random.Generator,
+    home_pose: tuple[Any, Any] | None = None,
 ) -> dict[str, Any]:
     """Let a fresh expert finish the episode from the env's current state (a reset, or a restored
-    mid-episode snapshot: expert takeover); record every step as in ``collect_episode``."""
+    mid-episode snapshot: expert takeover, with the episode's reset ``home_pose``, see ``ScriptedExpert``);
+    record every step as in ``collect_episode``."""
     from b2ff_gym.expert import ScriptedExpert
 
     raw = env.unwrapped.raw_env
-    expert = ScriptedExpert(env)
+    expert = ScriptedExpert(env, home_pose=home_pose)
     rec: dict[str, list[Any]] = {k: [] for k in ("actions", "executed_actions", "states", "state", "object_state")}
     rec["rewards"], rec["dones"] = [], []
     term = trunc = False

@@ -1036,9 +1036,20 @@ class ScriptedExpert:
     sim through ``env.unwrapped.raw_env`` (privileged), so ``obs`` is only accepted for API symmetry.
     """
 
-    def __init__(self, env: Any, config: ExpertConfig | None = None) -> None:
+    def __init__(
+        self,
+        env: Any,
+        config: ExpertConfig | None = None,
+        *,
+        home_pose: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
+    ) -> None:
+        """``home_pose`` = (eef position, eef rotation) of the episode's reset, the frame every rotation
+        target is anchored to (default: the pose at construction). Pass the episode's (``home_pose`` of an
+        expert made right after ``env.reset``) when taking over mid-episode: anchoring to a rotated
+        mid-episode pose offsets every rotation target and can jam the wrist."""
         self.env = env
         self.cfg = config or ExpertConfig()
+        self._home_pose = home_pose
         self.scene: Scene | None = None
         self._raw_id: int | None = None
         self.skill: Skill | None = None
@@ -1062,6 +1073,13 @@ class ScriptedExpert:
         self.grip_cmd_steps = 0
         self.base_rot = self.scene.eef_rot
         self.home = self.scene.eef  # the reset pose: comfortable, far from the stretched-arm singularity
+        if self._home_pose is not None:
+            self.home, self.base_rot = (np.array(v, dtype=np.float64) for v in self._home_pose)
+
+    @property
+    def home_pose(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(home eef position, anchor rotation): pass to a takeover expert of the same episode."""
+        return self.home.copy(), self.base_rot.copy()
 
     def act(self, obs: Any = None) -> NDArray[np.float32]:
         raw = getattr(self.env, "unwrapped", self.env).raw_env

@@ -64,12 +64,14 @@ def run_takeovers(
 ) -> tuple[dict[str, Any], list[tuple[str, dict[str, Any], dict[str, Any]]]]:
     """One policy rollout and its expert takeovers: (summary, [(demo key, arrays, attrs), ...])."""
     from b2ff_gym.demos import record_expert
+    from b2ff_gym.expert import ScriptedExpert
 
     env_u = env.unwrapped
     horizon = env_u.suite.max_episode_steps  # the policy gets the usual budget; the env allows more
     pseed = TAKEOVER_SEED_BASE + rollout
     obs, info = env.reset(seed=pseed, options={"task_id": task_id, "placement_seed": pseed})
     policy.reset(info["instruction"], seed=pseed)
+    home_pose = ScriptedExpert(env).home_pose  # the reset pose anchors the takeover expert's rotations
     L = policy.chunk_length
     snaps: list[tuple[Any, dict[str, Any], dict[str, Any]]] = []  # (snapshot, obs, info) at decision points
     term = trunc = False
@@ -101,7 +103,7 @@ def run_takeovers(
     for k, d in enumerate(chosen):
         snap, _, _ = snaps[d]
         obs, info = env_u.restore(snap)
-        ep = record_expert(env, obs, info, noise_std=cfg.noise_std, rng=rng)
+        ep = record_expert(env, obs, info, noise_std=cfg.noise_std, rng=rng, home_pose=home_pose)
         key = takeover_key(task_id, rollout, k)
         summary["takeovers"].append(
             {
