@@ -125,3 +125,20 @@ def test_an_object_already_in_a_basket_is_no_roof(cached_env):
     assert s.surface_z(site[:2], s.robot_bodies) > site[2] + 0.02  # something is above the region now
     assert not enclosed(s, "basket_1_contain_region")
     assert type(make_skill(ex, ["in", "tomato_sauce_1", "basket_1_contain_region"])) is PickPlace
+
+
+def test_takeover_expert_anchored_to_the_reset_pose_finishes_from_a_rotated_wrist(cached_env):
+    """Expert takeover mid-episode (``b2ff collect-takeovers``): after 10 steps of another controller that
+    rotated the wrist, a fresh expert given the episode's reset ``home_pose`` opens the drawer."""
+    from b2ff_gym.demos import record_expert
+
+    env = cached_env("B2FFLibero-Goal-v0", obs_mode="state", task_id=0)
+    obs, info = env.reset(seed=0, options={"init_state_id": 0})
+    anchor = ScriptedExpert(env).home_pose
+    for _ in range(10):
+        obs, _, _, _, info = env.step(np.array([1.0, 0.8, -1.0, -1.0, -1.0, 1.0, -1.0], np.float32))
+    rot_moved = ScriptedExpert(env).home_pose[1]
+    assert not np.allclose(rot_moved, anchor[1], atol=0.05)  # the wrist did turn: the anchor matters
+    ep = record_expert(env, obs, info, noise_std=0.0, rng=np.random.default_rng(0), home_pose=anchor)
+    assert ep["success"], f"ended after {ep['steps']} steps"
+    assert ep["arrays"]["states"][0][0] > 0  # recorded from the mid-episode state on, not from a reset
