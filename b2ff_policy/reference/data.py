@@ -33,6 +33,7 @@ class DemoArrays:
     instructions: dict[int, str]
     n_demos: int
     placements: str = "init-states"  # how the demos' start states were drawn (collect-demos --placements)
+    cdf: NDArray[np.float64] | None = None  # (N,) cumulative row probabilities (None: rows uniform)
 
     def sample(
         self,
@@ -50,7 +51,10 @@ class DemoArrays:
         ``xy_masks`` (n_tasks, 2, F) from ``features.world_xy_masks`` says which features move. Delta-eef
         actions and object-eef offsets are unchanged by it, so the policy cannot lean on where things
         are in the world, only on where they are relative to the gripper."""
-        i = rng.integers(0, len(self.x), batch)
+        if self.cdf is None:
+            i = rng.integers(0, len(self.x), batch)
+        else:
+            i = np.minimum(np.searchsorted(self.cdf, rng.random(batch), side="right"), len(self.x) - 1)
         last = self.end[i] - 1
         nxt = np.minimum(i + chunk, last)
         k = rng.integers(1, max_k + 1, batch)
@@ -114,8 +118,14 @@ def load_suite_demos(path: Path, spec: FeatureSpec, task_counts: dict[int, tuple
     )
 
 
-def concat_demos(parts: list[DemoArrays]) -> DemoArrays:
-    """Several suite files' demos as one set (rows re-offset); ``placements`` joins the parts' modes."""
+def concat_demos(parts: list[DemoArrays], shares: list[float] | None = None) -> DemoArrays:
+    """Several suite files' demos as one set (rows re-offset); ``placements`` joins the parts' modes.
+
+    ``shares`` (one per part, summing to 1): the expected share of each batch drawn from each part
+    (rows uniform within a part); None: rows uniform over all parts."""
+    if shares is not None:
+        if len(shares) != len(parts) or min(shares) < 0 or abs(sum(shares) - 1.0) > 1e-9:
+            raise ValueError(f"shares {shares} must be {len(parts)} non-negative numbers summing to 1")
     if len(parts) == 1:
         return parts[0]
     offsets = np.cumsum([0] + [len(p.x) for p in parts[:-1]])
@@ -133,4 +143,7 @@ def concat_demos(parts: list[DemoArrays]) -> DemoArrays:
         instructions=instructions,
         n_demos=sum(p.n_demos for p in parts),
         placements="+".join(dict.fromkeys(p.placements for p in parts)),
+        cdf=None
+        if shares is None
+        else np.cumsum(np.concatenate([np.full(len(p.x), w / len(p.x)) for p, w in zip(parts, shares, strict=True)])),
     )

@@ -31,6 +31,9 @@ class TrainConfig:
     # more demo dirs holding <suite>.hdf5 in the same layout, trained on beside `demos` (e.g. the
     # expert-takeover demos of `b2ff collect-takeovers`)
     extra_demos: tuple[Path, ...] = ()
+    # share of each batch drawn from `extra_demos` (rows uniform within each part); None: every row of
+    # every demo file equally likely (takeover demos are short, so they would be a few % of the batches)
+    extra_share: float | None = None
     out: Path | None = None  # checkpoint dir (default: runs/policy/<suite>)
     steps: int = 10000  # optimiser steps
     batch: int = 256  # samples per step
@@ -54,6 +57,8 @@ class TrainConfig:
             raise ValueError(f"action_features {self.action_features!r} is not one of {', '.join(ACTION_FEATURES)}")
         if self.hindsight_k < 1:
             raise ValueError(f"hindsight_k must be >= 1, not {self.hindsight_k}")
+        if self.extra_share is not None and not (0.0 <= self.extra_share <= 1.0 and self.extra_demos):
+            raise ValueError(f"extra_share must be in [0, 1] and needs extra_demos, not {self.extra_share}")
         if not self.shift_xy >= 0:
             raise ValueError(f"shift_xy must be >= 0, not {self.shift_xy}")
         cfg = self
@@ -95,7 +100,12 @@ def train_policy(cfg: TrainConfig) -> Path:
     assert cfg.out is not None
     name = get_suite(cfg.suite).name
     spec, counts, instructions = suite_layout(name)
-    data = concat_demos([load_suite_demos(d / f"{name}.hdf5", spec, counts) for d in (cfg.demos, *cfg.extra_demos)])
+    parts = [load_suite_demos(d / f"{name}.hdf5", spec, counts) for d in (cfg.demos, *cfg.extra_demos)]
+    shares = None
+    if cfg.extra_share is not None:  # the extra share split over the extra parts by their rows
+        n_extra = sum(len(p.x) for p in parts[1:])
+        shares = [1.0 - cfg.extra_share] + [cfg.extra_share * len(p.x) / n_extra for p in parts[1:]]
+    data = concat_demos(parts, shares)
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng(cfg.seed)

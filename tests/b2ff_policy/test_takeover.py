@@ -41,6 +41,11 @@ def test_concat_demos_keeps_every_sample_inside_its_own_demo():
     batch = c.sample(np.random.default_rng(0), 256, chunk=4, max_k=3)
     # a sample's future rows come from its own demo: the feature value there is the demo's first row
     assert np.array_equal(batch["next"][:, 0], batch["x"][:, 0]) and np.array_equal(batch["goal"], batch["x"])
+    # shares: the expected batch share of each part, whatever its number of rows
+    w = concat_demos([a, b], shares=[0.25, 0.75]).sample(np.random.default_rng(0), 4000, chunk=4, max_k=1)
+    assert 0.72 < np.mean(w["task"] == 1) < 0.78
+    with pytest.raises(ValueError, match="summing to 1"):
+        concat_demos([a, b], shares=[0.5, 0.6])
     with pytest.raises(ValueError, match="two instructions"):
         concat_demos([b, dataclasses.replace(b, instructions={1: "other"})])
 
@@ -94,5 +99,9 @@ def test_train_policy_reads_extra_demo_dirs(tmp_path):
     out = train_policy(dataclasses.replace(cfg, out=tmp_path / "ckpt"))
     meta = json.loads((out / "config.json").read_text())
     assert meta["data"]["demos"] == 6 + 4 and meta["train"]["extra_demos"] == [str(tmp_path / "b")]
+    shared = train_policy(dataclasses.replace(cfg, extra_share=0.5, out=tmp_path / "c1"))
+    assert json.loads((shared / "config.json").read_text())["train"]["extra_share"] == 0.5
+    with pytest.raises(ValueError, match="needs extra_demos"):
+        train_policy(dataclasses.replace(cfg, extra_demos=(), extra_share=0.5))
     with pytest.raises(FileNotFoundError, match="collect-demos"):
         train_policy(dataclasses.replace(cfg, extra_demos=(tmp_path / "missing",), out=tmp_path / "c2"))
