@@ -166,7 +166,7 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     from b2ff_gym.instances import load_instances
     from b2ff_gym.suites import SUITES, get_suite
     from b2ff_policy import oracle_data
-    from b2ff_policy.reference.policy import CHECKPOINTS, shipped_checkpoint
+    from b2ff_policy.reference.policy import CHECKPOINTS, checkpoint_fingerprint, shipped_checkpoint
 
     cfg.validate()
     rules = tuple(cfg.rules) or default_rules()
@@ -184,6 +184,21 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     cfg.out.mkdir(parents=True, exist_ok=True)
     path = cfg.out / "episodes.jsonl"
     done = load_done(path, _key)
+    # rows are keyed by checkpoint path; its fingerprint says which version of the directory ran them
+    by_path = {c: checkpoint_fingerprint(c) for c in ckpts.values()}
+    # (rows written before fingerprints existed carry none and are taken as they are)
+    stale = sorted(
+        {
+            r["policy"]
+            for r in done.values()
+            if r["policy"] in by_path and r.get("policy_sha") not in (None, by_path[r["policy"]])
+        }
+    )
+    if stale:
+        raise ValueError(
+            f"{path} holds rows of another version of checkpoint(s) {stale} (its files changed since): "
+            "use another --out, or delete those rows to rerun them"
+        )
 
     jobs = []
     for s in suites:
@@ -207,6 +222,7 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
 
     def store(rows: list[dict]) -> list[dict]:
         for r in rows:
+            r["policy_sha"] = by_path[r["policy"]]
             ctx = r.pop("_context", None)
             if ctx is not None:
                 inst = meta_by_id[r["instance"]]

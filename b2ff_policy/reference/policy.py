@@ -38,6 +38,18 @@ def shipped_checkpoint(suite: str) -> Path:
     return path
 
 
+def checkpoint_fingerprint(path: str | Path) -> str:
+    """16 hex digits of the SHA-256 of a checkpoint's weights and config: which version of a directory ran."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in ("config.json", "model.safetensors"):
+        f = Path(path) / name
+        if f.exists():
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
 class ReferencePolicy:
     """Load with ``ReferencePolicy.load(checkpoint_dir)``; then ``reset(instruction)`` per episode."""
 

@@ -96,11 +96,8 @@ def test_real_short_leaderboard_run_and_resume(tmp_path):
     assert rows["fixed-current"]["chosen_offset"] == 0 and rows["no-fix"]["chosen_offset"] is None
     o = rows[ORACLE]
     assert o["success"] == any(o["labels"]) and len(o["labels"]) == len(o["candidate_indices"])
-    assert (
-        rows["fixed-current"]["success"] == o["labels"][o["candidate_offsets"].index(0)]
-        if "candidate_offsets" in o
-        else True
-    )
+    fc = rows["fixed-current"]  # it held candidate f + 0: the oracle ran that same branch
+    assert fc["success"] == o["labels"][o["candidate_indices"].index(fc["chosen_index"])]
     samples = load_oracle_dataset(tmp_path / "oracle_Object_test.hdf5")
     assert len(samples) == 1 and sum(label_mix(samples).values()) == 1
     q = sm["qualitative"][0]
@@ -111,3 +108,12 @@ def test_real_short_leaderboard_run_and_resume(tmp_path):
     # a second run finds everything done: no new episodes
     sm2 = run_leaderboard(LeaderboardConfig(**{**cfg.__dict__, "qualitative": 0}))
     assert sm2["ran_instances"] == 0 and len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 3
+    # rows carry the checkpoint's fingerprint; rows of a changed checkpoint at the same path are refused
+    from b2ff_policy.reference.policy import checkpoint_fingerprint, shipped_checkpoint
+
+    assert {r["policy_sha"] for r in rows.values()} == {checkpoint_fingerprint(shipped_checkpoint("Object"))}
+    edited = [json.loads(x) for x in lines]
+    edited[0]["policy_sha"] = "0" * 16
+    (tmp_path / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in edited))
+    with pytest.raises(ValueError, match="another version of checkpoint"):
+        run_leaderboard(LeaderboardConfig(**{**cfg.__dict__, "qualitative": 0}))
