@@ -142,10 +142,10 @@ def write_demos(path: Path, demos: list[tuple[str, dict[str, Any], dict[str, Any
             for k, v in attrs.items():
                 g.attrs[k] = v
 
-    _write_h5_atomic(path, fill)
+    write_h5_atomic(path, fill)
 
 
-def _write_h5_atomic(path: Path, fill: Any) -> None:
+def write_h5_atomic(path: Path, fill: Any) -> None:
     import h5py
 
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
@@ -155,13 +155,13 @@ def _write_h5_atomic(path: Path, fill: Any) -> None:
 
 
 # ---------------------------------------------------------------------- workers
-def _shard_dir(out: Path, suite: str) -> Path:
+def shard_dir(out: Path, suite: str) -> Path:
     return out / "shards" / suite
 
 
 def _done_shards(out: Path, suite: str) -> dict[tuple[int, int, int], dict[str, Any]]:
     """Finished attempts of a suite: (task, init, attempt) -> summary (from the shard's JSON sidecar)."""
-    d = _shard_dir(out, suite)
+    d = shard_dir(out, suite)
     res = {}
     if d.exists():
         for p in d.glob("*.json"):
@@ -175,7 +175,7 @@ def _collect_job(job: dict[str, Any]) -> list[dict[str, Any]]:
 
     suite, task, out = job["suite"], job["task_id"], Path(job["out"])
     env = B2FFLiberoEnv(suite, obs_mode="state", task_id=task)
-    d = _shard_dir(out, suite)
+    d = shard_dir(out, suite)
     d.mkdir(parents=True, exist_ok=True)
     summaries = []
     sampled = job.get("placements", "init-states") == "sampled"
@@ -267,7 +267,7 @@ def collect_demos(cfg: CollectConfig) -> list[Path]:
             other = [k for k, v in done.items() if (v.get("placement_seed") is None) != standard]
             if other:
                 raise ValueError(
-                    f"{_shard_dir(cfg.out, suite)} holds demos of the other placement mode than {cfg.placements!r}: "
+                    f"{shard_dir(cfg.out, suite)} holds demos of the other placement mode than {cfg.placements!r}: "
                     "collect into another --out"
                 )
             jobs = []
@@ -308,7 +308,7 @@ def build_suite_file(cfg: CollectConfig, suite: str, tasks: list[int]) -> Path:
     import h5py
 
     done = _done_shards(cfg.out, suite)
-    d = _shard_dir(cfg.out, suite)
+    d = shard_dir(cfg.out, suite)
     keep: list[dict[str, Any]] = []
     stats = {}
     for t in tasks:
@@ -343,7 +343,7 @@ def build_suite_file(cfg: CollectConfig, suite: str, tasks: list[int]) -> Path:
         data.attrs["n_attempts"] = sum(v["attempts"] for v in stats.values())
         data.attrs["n_failed"] = sum(v["failed"] for v in stats.values())
 
-    _write_h5_atomic(path, fill)
+    write_h5_atomic(path, fill)
     return path
 
 
@@ -410,7 +410,7 @@ def render_demos(cfg: RenderConfig) -> list[Path]:
                         for c in cfg.cameras:
                             g.create_dataset(f"obs/{c}_image", data=np.asarray(frames[c]), compression="gzip")
 
-            _write_h5_atomic(dst, fill)
+            write_h5_atomic(dst, fill)
         if env is not None:
             env.close()
         print(f"wrote {dst}")

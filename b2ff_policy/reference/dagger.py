@@ -29,6 +29,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from b2ff_gym.demos import shard_dir, write_h5_atomic
+
 TAKEOVER_SEED_BASE = 200_000  # rollout r starts from sampled placement seed TAKEOVER_SEED_BASE + r
 
 
@@ -130,12 +132,8 @@ def run_takeovers(
     return summary, demos
 
 
-def _shard_dir(out: Path, suite: str) -> Path:
-    return out / "shards" / suite
-
-
 def _done(out: Path, suite: str) -> dict[tuple[int, int], dict[str, Any]]:
-    d = _shard_dir(out, suite)
+    d = shard_dir(out, suite)
     res = {}
     if d.exists():
         for p in d.glob("rollout_*.json"):
@@ -157,7 +155,7 @@ def _job(job: dict[str, Any]) -> list[dict[str, Any]]:
     suite, task = job["suite"], job["task_id"]
     env = B2FFLiberoEnv(suite, obs_mode="state", task_id=task)
     env.horizon = env.suite.max_episode_steps + cfg.expert_extra_steps  # room for late takeovers
-    d = _shard_dir(cfg.out, suite)
+    d = shard_dir(cfg.out, suite)
     d.mkdir(parents=True, exist_ok=True)
     out = []
     for r in job["rollouts"]:
@@ -187,7 +185,7 @@ def collect_takeovers(cfg: TakeoverConfig) -> Path:
     other = {s["checkpoint"] for s in done.values()} - {ckpt}
     if other:
         raise ValueError(
-            f"{_shard_dir(cfg.out, suite)} holds rollouts of another checkpoint ({sorted(other)}): use another --out"
+            f"{shard_dir(cfg.out, suite)} holds rollouts of another checkpoint ({sorted(other)}): use another --out"
         )
     meta = json.loads((Path(ckpt) / "config.json").read_text())
     if meta.get("suite") not in (None, suite):
@@ -234,11 +232,10 @@ def build_takeover_file(cfg: TakeoverConfig, suite: str, tasks: list[int], ckpt:
     """Merge the rollouts' demo shards of ``tasks`` into ``<out>/<suite>.hdf5`` (collect-demos' layout)."""
     import h5py
 
-    from b2ff_gym.demos import _write_h5_atomic
     from b2ff_gym.suites import get_suite
 
     done = _done(cfg.out, suite)
-    d = _shard_dir(cfg.out, suite)
+    d = shard_dir(cfg.out, suite)
     stats: dict[str, dict[str, int]] = {}
     mine = sorted((k, s) for k, s in done.items() if k[0] in tasks and k[1] < cfg.rollouts)
     for (t, _), s in mine:
@@ -269,5 +266,5 @@ def build_takeover_file(cfg: TakeoverConfig, suite: str, tasks: list[int], ckpt:
         data.attrs["n_demos"] = n
         data.attrs["per_task"] = json.dumps(stats)
 
-    _write_h5_atomic(path, fill)
+    write_h5_atomic(path, fill)
     return path
