@@ -11,7 +11,7 @@ import tyro
 from b2ff_gym.cli import COMMANDS, dispatch
 from b2ff_policy.display import ShowBankConfig
 from b2ff_policy.leaderboard import LeaderboardConfig
-from b2ff_policy.reference.dagger import TakeoverConfig
+from b2ff_policy.reference.dagger import DaggerConfig, TakeoverConfig
 from b2ff_policy.reference.train import TrainConfig
 
 
@@ -20,6 +20,7 @@ def main() -> None:
         **COMMANDS,
         "train-policy": TrainConfig,
         "collect-takeovers": TakeoverConfig,
+        "dagger": DaggerConfig,
         "show-bank": ShowBankConfig,
         "leaderboard": LeaderboardConfig,
     }
@@ -34,6 +35,10 @@ def main() -> None:
         from b2ff_policy.reference.dagger import collect_takeovers
 
         collect_takeovers(cmd)
+    elif isinstance(cmd, DaggerConfig):
+        from b2ff_policy.reference.dagger import run_dagger
+
+        run_dagger(cmd)
     elif isinstance(cmd, LeaderboardConfig):
         from b2ff_policy.leaderboard import run_leaderboard
 

@@ -166,6 +166,7 @@ def _job(job: dict[str, Any]) -> list[dict[str, Any]]:
             write_demos(d / f"{name}.hdf5", demos)
         summary["seconds"] = round(time.perf_counter() - t0, 3)
         summary["checkpoint"] = job["checkpoint"]
+        summary["checkpoint_sha"] = job["checkpoint_sha"]
         tmp = d / f"{name}.json.tmp"
         tmp.write_text(json.dumps(summary))
         os.replace(tmp, d / f"{name}.json")  # written last: its presence means the rollout is complete
@@ -177,12 +178,15 @@ def _job(job: dict[str, Any]) -> list[dict[str, Any]]:
 def collect_takeovers(cfg: TakeoverConfig) -> Path:
     """Collect (resumably, in parallel) and build ``<out>/<suite>.hdf5``; returns its path."""
     from b2ff_gym.suites import get_suite, num_tasks, task_meta
-    from b2ff_policy.reference.policy import shipped_checkpoint
+    from b2ff_policy.reference.policy import checkpoint_fingerprint, shipped_checkpoint
 
     suite = get_suite(cfg.suite).name
     ckpt = str(cfg.checkpoint or shipped_checkpoint(suite))
+    sha = checkpoint_fingerprint(ckpt)
     done = _done(cfg.out, suite)
-    other = {s["checkpoint"] for s in done.values()} - {ckpt}
+    # same path *and* same weights (a retrained checkpoint at the same path is another policy); sidecars
+    # written before fingerprints were recorded are matched by path alone
+    other = {s["checkpoint"] for s in done.values() if s["checkpoint"] != ckpt or s.get("checkpoint_sha", sha) != sha}
     if other:
         raise ValueError(
             f"{shard_dir(cfg.out, suite)} holds rollouts of another checkpoint ({sorted(other)}): use another --out"
@@ -202,7 +206,14 @@ def collect_takeovers(cfg: TakeoverConfig) -> Path:
         size = min(5, max(1, -(-len(todo) // max(1, cfg.workers))))
         for k in range(0, len(todo), size):
             jobs.append(
-                {"cfg": plain, "checkpoint": ckpt, "suite": suite, "task_id": t, "rollouts": todo[k : k + size]}
+                {
+                    "cfg": plain,
+                    "checkpoint": ckpt,
+                    "checkpoint_sha": sha,
+                    "suite": suite,
+                    "task_id": t,
+                    "rollouts": todo[k : k + size],
+                }
             )
     total = sum(len(j["rollouts"]) for j in jobs)
     t_start = time.perf_counter()
@@ -215,7 +226,7 @@ def collect_takeovers(cfg: TakeoverConfig) -> Path:
             bar.update(len(summaries))
             bar.set_postfix(policy_failed=failed, demos=demos)
         bar.close()
-    path = build_takeover_file(cfg, suite, tasks, ckpt)
+    path = build_takeover_file(cfg, suite, tasks, ckpt, sha)
     print(f"{path}: built in {time.perf_counter() - t_start:.1f} s")
     return path
 
@@ -228,7 +239,7 @@ def _results(jobs: list[dict[str, Any]], workers: int) -> Any:
         yield from pool.imap_unordered(_job, jobs)
 
 
-def build_takeover_file(cfg: TakeoverConfig, suite: str, tasks: list[int], ckpt: str) -> Path:
+def build_takeover_file(cfg: TakeoverConfig, suite: str, tasks: list[int], ckpt: str, sha: str = "") -> Path:
     """Merge the rollouts' demo shards of ``tasks`` into ``<out>/<suite>.hdf5`` (collect-demos' layout)."""
     import h5py
 
@@ -262,9 +273,127 @@ def build_takeover_file(cfg: TakeoverConfig, suite: str, tasks: list[int], ckpt:
         data.attrs["env_args"] = json.dumps({"suite": suite, "obs_mode": "state", "action_chunk": None})
         data.attrs["placements"] = "takeover"
         data.attrs["checkpoint"] = ckpt
+        data.attrs["checkpoint_sha"] = sha
         data.attrs["total"] = total
         data.attrs["n_demos"] = n
         data.attrs["per_task"] = json.dumps(stats)
 
     write_h5_atomic(path, fill)
     return path
+
+
+@dataclasses.dataclass(frozen=True)
+class DaggerConfig:
+    """Rounds of expert takeovers and retraining, from the scripted demos to a checkpoint (resumable).
+
+    Round 0 is ``train-policy`` on ``demos`` alone (or ``start``); round k collects takeovers with round
+    k-1's policy and trains on ``demos`` plus the takeovers of rounds 1..k. Per-round settings take one
+    value per round (the last one repeats)."""
+
+    suite: str = "Goal"  # suite to train
+    demos: Path = Path("runs/demos_sampled")  # the scripted demos (`b2ff collect-demos --placements sampled`)
+    start: Path | None = None  # round-0 checkpoint (None: trained from `demos` alone)
+    rounds: int = 2  # takeover + retrain rounds after round 0
+    # task ids per round, comma-separated ("all" or "": every task), e.g. `--tasks 0,1,3 all`
+    tasks: tuple[str, ...] = ("all",)
+    rollouts: tuple[int, ...] = (12,)  # policy rollouts per task, per round
+    takeovers: int = 3  # expert takeovers per failed rollout
+    expert_extra_steps: int = 400  # sim steps the takeover expert may run past the usual horizon
+    extra_share: tuple[float, ...] = (0.3,)  # batch share of all takeover demos, per round
+    steps: int = 10000  # optimiser steps per training run
+    preset: str = "default"  # train-policy preset ("debug": seconds, for smoke tests)
+    workers: int = 2  # takeover processes
+    seed: int = 0  # seeds training and the takeover points
+    threads: int = 2  # torch CPU threads for training
+    out: Path = Path("runs/dagger")  # <out>/<suite>/round_<k>/{policy,takeovers}/
+
+    def round_tasks(self, k: int) -> tuple[int, ...]:
+        spec = _per_round(self.tasks, k).strip()
+        if spec in ("", "all"):
+            return ()
+        try:
+            return tuple(int(t) for t in spec.split(","))
+        except ValueError:
+            raise ValueError(f"tasks entry {spec!r} is not a comma-separated list of task ids or 'all'") from None
+
+
+def _per_round(values: tuple[Any, ...], k: int) -> Any:
+    """Round k's (1-based) value of a per-round setting: the k-th entry, the last one repeating."""
+    if not values:
+        raise ValueError("a per-round setting needs at least one value")
+    return values[min(k, len(values)) - 1]
+
+
+def _takeover_counts(path: Path) -> tuple[int, int]:
+    """(takeover demos, failed policy rollouts) of a built takeover file."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        per_task = json.loads(f["data"].attrs["per_task"])
+        return int(f["data"].attrs["n_demos"]), sum(v["policy_failed"] for v in per_task.values())
+
+
+def run_dagger(cfg: DaggerConfig) -> Path:
+    """Run (or resume) every round; returns the last round's checkpoint dir."""
+    from b2ff_gym.suites import get_suite
+    from b2ff_policy.reference.train import TrainConfig, train_policy
+
+    suite = get_suite(cfg.suite).name
+    if cfg.rounds < 0:
+        raise ValueError(f"rounds must be >= 0, not {cfg.rounds}")
+    root = cfg.out.absolute() / suite  # absolute: the takeover shards record the collecting checkpoint's path
+    for k in range(1, cfg.rounds + 1):  # validate every round before hours of work start
+        cfg.round_tasks(k)
+        _per_round(cfg.rollouts, k)
+        _per_round(cfg.extra_share, k)
+
+    def trained(out: Path, tcfg: TrainConfig) -> Path:
+        meta = out / "config.json"
+        want = json.loads(json.dumps(dataclasses.asdict(tcfg.resolved()), default=str))
+        if meta.exists() and (out / "model.safetensors").exists():
+            have = json.loads(meta.read_text()).get("train")
+            if have != want:
+                raise ValueError(f"{out} was trained with other settings ({have} != {want}): use another --out")
+            print(f"{out}: trained already")
+            return out
+        return train_policy(tcfg)
+
+    base = TrainConfig(
+        suite=suite, preset=cfg.preset, demos=cfg.demos, steps=cfg.steps, seed=cfg.seed, threads=cfg.threads
+    )
+    if cfg.start is not None:
+        policy = cfg.start.absolute()
+    else:
+        policy = trained(root / "round_0" / "policy", dataclasses.replace(base, out=root / "round_0" / "policy"))
+    extra: list[Path] = []
+    for k in range(1, cfg.rounds + 1):
+        print(f"DAgger round {k}/{cfg.rounds}: takeovers with {policy}")
+        tk_dir = root / f"round_{k}" / "takeovers"
+        collect_takeovers(
+            TakeoverConfig(
+                suite=suite,
+                checkpoint=policy,
+                tasks=cfg.round_tasks(k),
+                rollouts=_per_round(cfg.rollouts, k),
+                takeovers=cfg.takeovers,
+                expert_extra_steps=cfg.expert_extra_steps,
+                workers=cfg.workers,
+                seed=cfg.seed,
+                out=tk_dir,
+            )
+        )
+        made, failed = _takeover_counts(tk_dir / f"{suite}.hdf5")
+        if not made:
+            if not failed:  # nothing left to correct on these placements
+                print(f"DAgger round {k}: the policy solved every rollout; stopping with {policy}")
+                return policy
+            raise RuntimeError(
+                f"DAgger round {k}: the expert finished none of its takeovers from {failed} failed rollouts "
+                f"(see {tk_dir / 'shards'}); raise --rollouts or --takeovers"
+            )
+        extra.append(tk_dir)
+        out = root / f"round_{k}" / "policy"
+        tcfg = dataclasses.replace(base, extra_demos=tuple(extra), extra_share=_per_round(cfg.extra_share, k), out=out)
+        policy = trained(out, tcfg)
+    print(f"DAgger {suite}: final checkpoint {policy}")
+    return policy

@@ -86,6 +86,21 @@ def suite_layout(suite: str) -> tuple[Any, dict[int, tuple[int, int]], list[str]
     return FeatureSpec(n_slots, n_joints), counts, instr
 
 
+def demo_source(path: Path) -> dict[str, Any]:
+    """Provenance of one demo file for a checkpoint's config.json: where its start states came from and,
+    for takeover demos, which policy version (fingerprint) drove the rollouts."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        a = f["data"].attrs
+        src: dict[str, Any] = {"path": str(path), "placements": str(a.get("placements", "init-states"))}
+        src["demos"] = len(f["data"])
+        for k in ("checkpoint", "checkpoint_sha"):
+            if k in a:
+                src[k] = str(a[k])
+    return src
+
+
 def train_policy(cfg: TrainConfig) -> Path:
     """Train and write the checkpoint; returns its directory."""
     import torch
@@ -161,7 +176,12 @@ def train_policy(cfg: TrainConfig) -> Path:
         "task_counts": {str(t): list(c) for t, c in counts.items()},
         "instructions": instructions,
         "train": json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
-        "data": {"demos": data.n_demos, "steps": int(len(data.x)), "placements": data.placements},
+        "data": {
+            "demos": data.n_demos,
+            "steps": int(len(data.x)),
+            "placements": data.placements,
+            "sources": [demo_source(d / f"{name}.hdf5") for d in (cfg.demos, *cfg.extra_demos)],
+        },
         "final_losses": losses,
         "train_seconds": round(time.perf_counter() - t0, 1),
     }

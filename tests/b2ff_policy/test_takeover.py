@@ -105,3 +105,55 @@ def test_train_policy_reads_extra_demo_dirs(tmp_path):
         train_policy(dataclasses.replace(cfg, extra_demos=(), extra_share=0.5))
     with pytest.raises(FileNotFoundError, match="collect-demos"):
         train_policy(dataclasses.replace(cfg, extra_demos=(tmp_path / "missing",), out=tmp_path / "c2"))
+
+
+def test_dagger_rounds_chain_train_and_takeovers_and_resume(tmp_path, capsys):
+    """`b2ff dagger`: round 0 trains on the demos, round 1 collects takeovers with round 0's policy on a
+    real env and trains on both; a rerun redoes nothing; other settings in the same dir are refused."""
+    from test_reference import _fake_suite_file
+
+    from b2ff_policy.reference.dagger import DaggerConfig, run_dagger
+    from b2ff_policy.reference.policy import checkpoint_fingerprint
+
+    (tmp_path / "demos").mkdir()
+    _fake_suite_file(tmp_path / "demos" / "Object.hdf5", demos=2)
+    cfg = DaggerConfig(
+        suite="Object",
+        demos=tmp_path / "demos",
+        rounds=1,
+        tasks=("1",),
+        rollouts=(1,),
+        takeovers=3,
+        expert_extra_steps=300,
+        extra_share=(0.5,),
+        preset="debug",
+        workers=1,
+        out=tmp_path / "dagger",
+    )
+    final = run_dagger(cfg)
+    root = tmp_path / "dagger" / "Object"
+    assert final == root / "round_1" / "policy"
+    (side,) = (root / "round_1" / "takeovers" / "shards" / "Object").glob("rollout_*.json")
+    summary = json.loads(side.read_text())
+    # the debug policy (2 optimiser steps on synthetic demos) fails; the expert took over from its state
+    assert not summary["policy_success"] and any(t["success"] for t in summary["takeovers"]), summary
+    n_tk = sum(t["success"] for t in summary["takeovers"])
+    assert summary["checkpoint"] == str(root / "round_0" / "policy")
+    assert summary["checkpoint_sha"] == checkpoint_fingerprint(root / "round_0" / "policy")
+    meta = json.loads((final / "config.json").read_text())
+    assert meta["train"]["extra_share"] == 0.5 and meta["data"]["demos"] == 4 + n_tk
+    src = meta["data"]["sources"]
+    assert [s["placements"] for s in src] == ["init-states", "takeover"]
+    assert src[1]["checkpoint_sha"] == summary["checkpoint_sha"] and src[1]["demos"] == n_tk
+    stamps = {
+        p: p.stat().st_mtime_ns
+        for p in (side, final / "model.safetensors", root / "round_0" / "policy" / "config.json")
+    }
+    capsys.readouterr()
+    assert run_dagger(cfg) == final  # resume: every round is found done
+    assert "trained already" in capsys.readouterr().out
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    with pytest.raises(ValueError, match="other settings"):
+        run_dagger(dataclasses.replace(cfg, extra_share=(0.25,)))
+    with pytest.raises(ValueError, match="comma-separated"):
+        run_dagger(dataclasses.replace(cfg, rounds=2, tasks=("1", "x")))
