@@ -23,12 +23,15 @@ def test_every_shipped_checkpoint_has_an_easy_task_here():
 
 @pytest.mark.parametrize("suite", SHIPPED)
 def test_shipped_checkpoint_conforms_and_solves_a_held_out_episode(suite):
-    """Trained on sampled placements only, so init state 0 is held out; deterministic rollout. The env is
-    closed after the test, not cached: one per suite would hold GBs for the rest of the session."""
+    """Trained on sampled placements only (+ takeovers from them), so init state 0 is held out; deterministic
+    rollout. The env is closed after the test, not cached: one per suite would hold GBs for the session."""
     import gymnasium as gym
 
     p = ReferencePolicy.load(CHECKPOINTS / suite)
-    assert p.meta["data"]["placements"] == "sampled"  # the 50 standard init states were never trained on
+    # the 50 standard init states were never trained on: scripted demos and expert takeovers both start
+    # from freshly sampled placements
+    assert set(p.meta["data"]["placements"].split("+")) <= {"sampled", "takeover"}, p.meta["data"]
+    assert "sampled" in p.meta["data"]["placements"]
     assert p.meta["suite"] == suite
     env = gym.make(
         f"B2FFLibero-{suite}-v0",

@@ -157,3 +157,32 @@ def test_dagger_rounds_chain_train_and_takeovers_and_resume(tmp_path, capsys):
         run_dagger(dataclasses.replace(cfg, extra_share=(0.25,)))
     with pytest.raises(ValueError, match="comma-separated"):
         run_dagger(dataclasses.replace(cfg, rounds=2, tasks=("1", "x")))
+
+
+@pytest.mark.parametrize("failed", [0, 2])
+def test_dagger_round_without_takeover_demos_stops_or_says_why(tmp_path, monkeypatch, failed):
+    """No takeover demo in a round: a policy that solved every rollout is the result; one whose failures
+    the expert could not finish is a clear error, not a silent retrain on nothing new."""
+    import h5py
+    from test_reference import _fake_suite_file
+
+    from b2ff_policy.reference import dagger
+    from b2ff_policy.reference.train import TrainConfig, train_policy
+
+    _fake_suite_file(tmp_path / "Object.hdf5", demos=2)
+    start = train_policy(TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "start"))
+
+    def no_demos(cfg):
+        cfg.out.mkdir(parents=True)
+        with h5py.File(cfg.out / "Object.hdf5", "w") as f:
+            f.create_group("data").attrs.update(n_demos=0, per_task=json.dumps({"1": {"policy_failed": failed}}))
+        return cfg.out / "Object.hdf5"
+
+    monkeypatch.setattr(dagger, "collect_takeovers", no_demos)
+    cfg = dagger.DaggerConfig(suite="Object", demos=tmp_path, start=start, rounds=2, preset="debug", out=tmp_path / "d")
+    if failed:
+        with pytest.raises(RuntimeError, match="finished none of its takeovers from 2 failed rollouts"):
+            dagger.run_dagger(cfg)
+    else:
+        assert dagger.run_dagger(cfg) == start.absolute()
+    assert not (tmp_path / "d" / "Object" / "round_1" / "policy").exists()
