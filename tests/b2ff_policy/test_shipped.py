@@ -12,7 +12,7 @@ from b2ff_policy.reference.policy import CHECKPOINTS, ReferencePolicy  # noqa: E
 from b2ff_policy.rollout import run_policy_episode  # noqa: E402
 
 # One easy (suite -> task id) per shipped checkpoint, solved at init state 0 in benchmarks/policy_success.py.
-EASY_TASK = {"Object": 2, "Spatial": 3, "Goal": 6, "Long": 5}
+EASY_TASK = {"Object": 2, "Spatial": 3, "Goal": 6, "Long": 6}
 SHIPPED = sorted(p.name for p in CHECKPOINTS.iterdir() if (p / "config.json").exists())
 
 
