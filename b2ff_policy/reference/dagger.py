@@ -304,6 +304,7 @@ class DaggerConfig:
     preset: str = "default"  # train-policy preset ("debug": seconds, for smoke tests)
     workers: int = 2  # takeover processes
     seed: int = 0  # seeds training and the takeover points
+    members: int = 1  # train-policy --members: ensemble size of every round's checkpoint
     threads: int = 2  # torch CPU threads for training
     out: Path = Path("runs/dagger")  # <out>/<suite>/round_<k>/{policy,takeovers}/
 
@@ -352,6 +353,8 @@ def run_dagger(cfg: DaggerConfig) -> Path:
         want = json.loads(json.dumps(dataclasses.asdict(tcfg.resolved()), default=str))
         if meta.exists() and (out / "model.safetensors").exists():
             have = json.loads(meta.read_text()).get("train")
+            if isinstance(have, dict):  # trained before the ensemble option existed: one member
+                have = {"members": 1, **have}
             if have != want:
                 raise ValueError(f"{out} was trained with other settings ({have} != {want}): use another --out")
             print(f"{out}: trained already")
@@ -359,7 +362,13 @@ def run_dagger(cfg: DaggerConfig) -> Path:
         return train_policy(tcfg)
 
     base = TrainConfig(
-        suite=suite, preset=cfg.preset, demos=cfg.demos, steps=cfg.steps, seed=cfg.seed, threads=cfg.threads
+        suite=suite,
+        preset=cfg.preset,
+        demos=cfg.demos,
+        steps=cfg.steps,
+        seed=cfg.seed,
+        members=cfg.members,
+        threads=cfg.threads,
     )
     if cfg.start is not None:
         policy = cfg.start.absolute()

@@ -4,6 +4,9 @@
     action      x_t, v - x_t, task -> a_{t:t+L}  (L, 7)  (v: the subgoal, a milestone payload;
                                                      ``action_features`` masks what it reads)
 
+With ``members > 1`` the checkpoint holds an ensemble (``EnsembleNet``): the foresight is the members'
+mean, and the action chunk the mean of the members' chunks for that subgoal.
+
 Inputs are normalised with statistics stored in the checkpoint; the instruction enters as a learned
 per-task embedding (the suites' instructions are a closed set of 10; a sentence encoder would need
 hub weights, which nothing here may load).
@@ -32,6 +35,7 @@ class ModelConfig:
     dropout: float = 0.0  # on hidden layers
     n_slots: int = 0  # object slots of the feature layout (for the action-feature mask)
     action_features: str = "both"  # features.ACTION_FEATURES: what the action head reads of (x, v - x)
+    members: int = 1  # ensemble size: nets trained alike from seeds seed..seed+members-1, outputs averaged
 
 
 def mlp(inp: int, out: int, hidden: int, depth: int, dropout: float) -> nn.Sequential:
@@ -77,3 +81,35 @@ class ForesightNet(nn.Module):
         to [-1, 1]; the expert's labels sit on those bounds often, which a tanh could never reach)."""
         h = torch.cat([self.norm(x) * self.amask, (v - x) / self.sd * self.amask, self.task(task)], -1)
         return self.action(h).view(-1, self.cfg.chunk_length, 7)
+
+
+class EnsembleNet(nn.Module):
+    """``members`` ForesightNets of one config (same data and normalisation, different seeds): mean
+    foresight and mean action chunk. Training seeds alone moved Long's nominal success by 10 points;
+    the mean of several fits is the usual remedy for that variance."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.members = nn.ModuleList(ForesightNet(cfg) for _ in range(cfg.members))
+
+    @property
+    def mu(self) -> torch.Tensor:
+        return self.members[0].mu
+
+    @property
+    def sd(self) -> torch.Tensor:
+        return self.members[0].sd
+
+    def future(self, x: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
+        return torch.stack([m.future(x, task) for m in self.members]).mean(0)
+
+    def actions(self, x: torch.Tensor, v: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
+        return torch.stack([m.actions(x, v, task) for m in self.members]).mean(0)
+
+
+def build_net(cfg: ModelConfig) -> ForesightNet | EnsembleNet:
+    """The network a checkpoint of ``cfg`` holds: one ForesightNet, or an ensemble of ``cfg.members``."""
+    if cfg.members < 1:
+        raise ValueError(f"members must be >= 1, not {cfg.members}")
+    return ForesightNet(cfg) if cfg.members == 1 else EnsembleNet(cfg)

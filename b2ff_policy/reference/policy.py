@@ -76,13 +76,13 @@ class ReferencePolicy:
     def load(cls, path: str | Path) -> ReferencePolicy:
         from safetensors.torch import load_file
 
-        from b2ff_policy.reference.model import ForesightNet, ModelConfig
+        from b2ff_policy.reference.model import ModelConfig, build_net
 
         path = Path(path)
         if not (path / "config.json").exists() or not (path / "model.safetensors").exists():
             raise FileNotFoundError(f"{path} is not a reference-policy checkpoint (config.json + model.safetensors)")
         meta = json.loads((path / "config.json").read_text())
-        net = ForesightNet(ModelConfig(**meta["model"]))
+        net = build_net(ModelConfig(**meta["model"]))
         net.load_state_dict(load_file(str(path / "model.safetensors")))
         return cls(net, meta)
 

@@ -46,6 +46,9 @@ class TrainConfig:
     depth: int = 3  # hidden layers per head
     chunk_length: int = 10  # L
     seed: int = 0
+    # ensemble size: members trained on the same data with seeds seed, seed+1, ...; the policy averages
+    # their foresight and action outputs (member 0 is exactly the members=1 checkpoint)
+    members: int = 1
     threads: int = 2  # torch CPU threads
 
     def resolved(self) -> TrainConfig:
@@ -59,6 +62,8 @@ class TrainConfig:
             raise ValueError(f"hindsight_k must be >= 1, not {self.hindsight_k}")
         if self.extra_share is not None and not (0.0 <= self.extra_share <= 1.0 and self.extra_demos):
             raise ValueError(f"extra_share must be in [0, 1] and needs extra_demos, not {self.extra_share}")
+        if self.members < 1:
+            raise ValueError(f"members must be >= 1, not {self.members}")
         if not self.shift_xy >= 0:
             raise ValueError(f"shift_xy must be >= 0, not {self.shift_xy}")
         cfg = self
@@ -105,11 +110,10 @@ def train_policy(cfg: TrainConfig) -> Path:
     """Train and write the checkpoint; returns its directory."""
     import torch
     from safetensors.torch import save_file
-    from tqdm import tqdm
 
     from b2ff_gym.suites import get_suite
     from b2ff_policy.reference.data import concat_demos, load_suite_demos
-    from b2ff_policy.reference.model import ForesightNet, ModelConfig
+    from b2ff_policy.reference.model import EnsembleNet, ModelConfig
 
     cfg = cfg.resolved()
     assert cfg.out is not None
@@ -121,9 +125,7 @@ def train_policy(cfg: TrainConfig) -> Path:
         n_extra = sum(len(p.x) for p in parts[1:])
         shares = [1.0 - cfg.extra_share] + [cfg.extra_share * len(p.x) / n_extra for p in parts[1:]]
     data = concat_demos(parts, shares)
-    torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
-    rng = np.random.default_rng(cfg.seed)
     mcfg = ModelConfig(
         feature_dim=spec.dim,
         n_tasks=len(instructions),
@@ -132,7 +134,60 @@ def train_policy(cfg: TrainConfig) -> Path:
         depth=cfg.depth,
         n_slots=spec.n_slots,
         action_features=cfg.action_features,
+        members=cfg.members,
     )
+    from b2ff_policy.reference.features import world_xy_masks
+
+    xy_masks = np.stack([world_xy_masks(spec, counts[t][0]) for t in range(len(instructions))])
+    t0 = time.perf_counter()
+    nets, member_losses = [], []
+    for k in range(cfg.members):
+        desc = f"train {name}" + (f" [{k + 1}/{cfg.members}]" if cfg.members > 1 else "")
+        net, losses = _fit(mcfg, data, cfg, cfg.seed + k, xy_masks, desc)
+        nets.append(net)
+        member_losses.append(losses)
+    if cfg.members == 1:
+        state = nets[0].state_dict()
+    else:
+        ens = EnsembleNet(mcfg)
+        for m, net in zip(ens.members, nets, strict=True):
+            m.load_state_dict(net.state_dict())
+        state = ens.state_dict()
+    losses = {k: float(np.mean([m[k] for m in member_losses])) for k in member_losses[0]}
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.contiguous() for k, v in state.items()}, str(cfg.out / "model.safetensors"))
+    meta = {
+        "format": "b2ff-reference-policy/1",
+        "suite": name,
+        "model": dataclasses.asdict(mcfg),
+        "features": dataclasses.asdict(spec),
+        "task_counts": {str(t): list(c) for t, c in counts.items()},
+        "instructions": instructions,
+        "train": json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
+        "data": {
+            "demos": data.n_demos,
+            "steps": int(len(data.x)),
+            "placements": data.placements,
+            "sources": [demo_source(d / f"{name}.hdf5") for d in (cfg.demos, *cfg.extra_demos)],
+        },
+        "final_losses": losses,  # the members' mean
+        **({"member_final_losses": member_losses} if cfg.members > 1 else {}),
+        "train_seconds": round(time.perf_counter() - t0, 1),
+    }
+    (cfg.out / "config.json").write_text(json.dumps(meta, indent=1) + "\n")
+    print(f"{cfg.out}: {data.n_demos} demos, {cfg.steps} steps in {meta['train_seconds']} s, losses {losses}")
+    return cfg.out
+
+
+def _fit(mcfg: Any, data: Any, cfg: TrainConfig, seed: int, xy_masks: Any, desc: str) -> tuple[Any, dict]:
+    """Train one ForesightNet on ``data`` from ``seed``. Returns (net, final losses)."""
+    import torch
+    from tqdm import tqdm
+
+    from b2ff_policy.reference.model import ForesightNet
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
     net = ForesightNet(mcfg)
     # normalisation from the data (a constant feature keeps sd 1)
     x = torch.from_numpy(data.x)
@@ -142,13 +197,9 @@ def train_policy(cfg: TrainConfig) -> Path:
     nxt = data.x[np.minimum(np.arange(len(data.x)) + cfg.chunk_length, data.end - 1)]
     dsd = torch.from_numpy(nxt - data.x).std(0)
     net.dsd.copy_(torch.where(dsd > 1e-6, dsd, torch.ones_like(dsd)))
-    from b2ff_policy.reference.features import world_xy_masks
-
-    xy_masks = np.stack([world_xy_masks(spec, counts[t][0]) for t in range(len(instructions))])
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + np.cos(np.pi * min(s, cfg.steps) / cfg.steps)))
-    t0 = time.perf_counter()
-    bar = tqdm(range(cfg.steps), desc=f"train {name}", unit="step", disable=cfg.steps < 50)
+    bar = tqdm(range(cfg.steps), desc=desc, unit="step", disable=cfg.steps < 50)
     losses: dict[str, float] = {}
     for step in bar:
         b = {
@@ -166,25 +217,4 @@ def train_policy(cfg: TrainConfig) -> Path:
         if step % 50 == 0 or step == cfg.steps - 1:
             losses = {"foresight": l_fut.item(), "action": l_act.item()}
             bar.set_postfix(fut=f"{losses['foresight']:.4f}", act=f"{losses['action']:.4f}")
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(cfg.out / "model.safetensors"))
-    meta = {
-        "format": "b2ff-reference-policy/1",
-        "suite": name,
-        "model": dataclasses.asdict(mcfg),
-        "features": dataclasses.asdict(spec),
-        "task_counts": {str(t): list(c) for t, c in counts.items()},
-        "instructions": instructions,
-        "train": json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
-        "data": {
-            "demos": data.n_demos,
-            "steps": int(len(data.x)),
-            "placements": data.placements,
-            "sources": [demo_source(d / f"{name}.hdf5") for d in (cfg.demos, *cfg.extra_demos)],
-        },
-        "final_losses": losses,
-        "train_seconds": round(time.perf_counter() - t0, 1),
-    }
-    (cfg.out / "config.json").write_text(json.dumps(meta, indent=1) + "\n")
-    print(f"{cfg.out}: {data.n_demos} demos, {cfg.steps} steps in {meta['train_seconds']} s, losses {losses}")
-    return cfg.out
+    return net, losses

@@ -93,6 +93,42 @@ def test_debug_preset_trains_saves_and_loads_exactly(tmp_path):
     assert (out / "model.safetensors").read_bytes() == (out2 / "model.safetensors").read_bytes()
 
 
+def test_ensemble_members_average_and_member_zero_is_the_single_checkpoint(tmp_path):
+    import torch
+    from safetensors.torch import load_file
+
+    from b2ff_policy.reference.policy import ReferencePolicy
+
+    _fake_suite_file(tmp_path / "Object.hdf5")
+    one = train_policy(TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "one"))
+    three = train_policy(TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "three", members=3))
+    meta = json.loads((three / "config.json").read_text())
+    assert meta["model"]["members"] == 3 and len(meta["member_final_losses"]) == 3
+    w1, w3 = load_file(str(one / "model.safetensors")), load_file(str(three / "model.safetensors"))
+    assert set(w3) == {f"members.{k}.{n}" for k in range(3) for n in w1}
+    assert all(torch.equal(w1[n], w3[f"members.0.{n}"]) for n in w1)  # member 0: seed 0, as if alone
+    assert not torch.equal(w3["members.0.action.0.weight"], w3["members.1.action.0.weight"])  # other seeds
+    _, _, instr = suite_layout("Object")
+    s = np.zeros(16, np.float32)
+    s[:3], s[6] = [0.05, 0.0, 1.0], 1.0
+    o = np.zeros(49, np.float32)
+    o[:3] = [0.2, 0.1, 0.9]
+    obs = {"state": s, "object_state": o}
+    ens = ReferencePolicy.load(three)
+    check_foresight_policy(ens, [obs, {"state": s * 0.5, "object_state": o}], instr[0])
+    ens.reset(instr[0])
+    v, chunk = ens.predict(obs)
+    x = torch.from_numpy(ens.features(obs))[None]
+    task = torch.tensor([0])
+    with torch.no_grad():
+        fut = torch.stack([m.future(x, task) for m in ens.net.members]).mean(0)
+        act = torch.stack([m.actions(x, fut, task) for m in ens.net.members]).mean(0)
+    assert np.allclose(v.payload, fut[0].numpy(), atol=1e-6)
+    assert np.allclose(chunk, np.clip(act[0].numpy(), -1, 1), atol=1e-6)
+    with pytest.raises(ValueError, match="members"):
+        TrainConfig(suite="Object", members=0).resolved()
+
+
 def test_unknown_instruction_names_the_closest(tmp_path):
     from b2ff_policy.reference.policy import ReferencePolicy
 
