@@ -348,13 +348,15 @@ def run_dagger(cfg: DaggerConfig) -> Path:
         _per_round(cfg.rollouts, k)
         _per_round(cfg.extra_share, k)
 
+    defaults = json.loads(json.dumps(dataclasses.asdict(TrainConfig()), default=str))
+
     def trained(out: Path, tcfg: TrainConfig) -> Path:
         meta = out / "config.json"
         want = json.loads(json.dumps(dataclasses.asdict(tcfg.resolved()), default=str))
         if meta.exists() and (out / "model.safetensors").exists():
             have = json.loads(meta.read_text()).get("train")
-            if isinstance(have, dict):  # trained before the ensemble option existed: one member
-                have = {"members": 1, **have}
+            if isinstance(have, dict):  # a setting added since that run had its default then
+                have = {**{k: v for k, v in defaults.items() if k not in have}, **have}
             if have != want:
                 raise ValueError(f"{out} was trained with other settings ({have} != {want}): use another --out")
             print(f"{out}: trained already")

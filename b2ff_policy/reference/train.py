@@ -140,10 +140,11 @@ def train_policy(cfg: TrainConfig) -> Path:
 
     xy_masks = np.stack([world_xy_masks(spec, counts[t][0]) for t in range(len(instructions))])
     t0 = time.perf_counter()
+    norm = _normalisation(data, cfg.chunk_length)
     nets, member_losses = [], []
     for k in range(cfg.members):
         desc = f"train {name}" + (f" [{k + 1}/{cfg.members}]" if cfg.members > 1 else "")
-        net, losses = _fit(mcfg, data, cfg, cfg.seed + k, xy_masks, desc)
+        net, losses = _fit(mcfg, data, norm, cfg, cfg.seed + k, xy_masks, desc)
         nets.append(net)
         member_losses.append(losses)
     if cfg.members == 1:
@@ -179,8 +180,26 @@ def train_policy(cfg: TrainConfig) -> Path:
     return cfg.out
 
 
-def _fit(mcfg: Any, data: Any, cfg: TrainConfig, seed: int, xy_masks: Any, desc: str) -> tuple[Any, dict]:
-    """Train one ForesightNet on ``data`` from ``seed``. Returns (net, final losses)."""
+def _normalisation(data: Any, chunk_length: int) -> dict[str, Any]:
+    """ForesightNet's buffers from the data: feature mean / sd and the sd of the change one chunk ahead
+    (a constant feature keeps sd 1). The same for every ensemble member."""
+    import torch
+
+    x = torch.from_numpy(data.x)
+    sd = x.std(0)
+    nxt = data.x[np.minimum(np.arange(len(data.x)) + chunk_length, data.end - 1)]
+    dsd = torch.from_numpy(nxt - data.x).std(0)
+    return {
+        "mu": x.mean(0),
+        "sd": torch.where(sd > 1e-6, sd, torch.ones_like(sd)),
+        "dsd": torch.where(dsd > 1e-6, dsd, torch.ones_like(dsd)),
+    }
+
+
+def _fit(
+    mcfg: Any, data: Any, norm: dict[str, Any], cfg: TrainConfig, seed: int, xy_masks: Any, desc: str
+) -> tuple[Any, dict]:
+    """Train one ForesightNet on ``data`` (normalisation ``norm``) from ``seed``. Returns (net, final losses)."""
     import torch
     from tqdm import tqdm
 
@@ -189,14 +208,8 @@ def _fit(mcfg: Any, data: Any, cfg: TrainConfig, seed: int, xy_masks: Any, desc:
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     net = ForesightNet(mcfg)
-    # normalisation from the data (a constant feature keeps sd 1)
-    x = torch.from_numpy(data.x)
-    sd = x.std(0)
-    net.mu.copy_(x.mean(0))
-    net.sd.copy_(torch.where(sd > 1e-6, sd, torch.ones_like(sd)))
-    nxt = data.x[np.minimum(np.arange(len(data.x)) + cfg.chunk_length, data.end - 1)]
-    dsd = torch.from_numpy(nxt - data.x).std(0)
-    net.dsd.copy_(torch.where(dsd > 1e-6, dsd, torch.ones_like(dsd)))
+    for k, v in norm.items():
+        getattr(net, k).copy_(v)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + np.cos(np.pi * min(s, cfg.steps) / cfg.steps)))
     bar = tqdm(range(cfg.steps), desc=desc, unit="step", disable=cfg.steps < 50)
