@@ -1213,6 +1213,7 @@ class Relocate(PickPlace):
 
     name = "relocate"
     drop_gap = 0.04  # set down anywhere out of the way: a higher release saves the slow last centimetres
+    spot_room = 0.012  # m: room from the other bodies up to which a spot scores better (beyond it nearness wins)
 
     def __init__(self, expert: ScriptedExpert, goal: list[str]) -> None:
         super().__init__(expert, goal)
@@ -1226,8 +1227,10 @@ class Relocate(PickPlace):
         return self.spot, s.surface_z(self.spot, exclude)
 
     def _choose_spot(self) -> NDArray[np.float64]:
-        """A near table point (within easy top-down reach) where the object's footprint keeps room (up
-        to 2.5 cm counts) from the drawer's sweep and every other body."""
+        """The nearest table point (within easy top-down reach) where the object's footprint keeps 1.5 cm
+        from the drawer's sweep and a few millimetres from every other body. Nearest, not roomiest: the
+        next to a drawer are often a couple of centimetres wide, and the nearest one is much the same
+        spot in every episode (a policy trained on the demos finds the object there again)."""
         s = self.s
         lo, hi = s.bounds(self.obj)
         c, r = (lo[:2] + hi[:2]) / 2, 0.5 * float(np.max(hi[:2] - lo[:2]))
@@ -1249,19 +1252,26 @@ class Relocate(PickPlace):
         others.append(box_lo + (box_hi - box_lo) * (_SIGNS + 1) / 2)
         others = np.array(others)
         best, best_score = None, -np.inf
-        for radius in np.arange(0.06, 0.4, 0.02):
-            for ang in np.deg2rad(np.arange(0, 360, 15)):
-                p = c + radius * np.array([np.cos(ang), np.sin(ang)])
+        # a 1 cm grid: the free spots next to a drawer can be a couple of centimetres wide
+        for px in np.arange(-0.35, 0.151, 0.01):
+            for py in np.arange(-0.3, 0.301, 0.01):
+                p = np.array([px, py])
                 # within easy reach: farther out the arm reaches the drawer with its elbow straight and jams
-                if not (-0.35 < p[0] < 0.15 and -0.3 < p[1] < 0.3) or np.linalg.norm(p - ROBOT_BASE_XY) > 0.62:
+                if np.linalg.norm(p - ROBOT_BASE_XY) > 0.62:
                     continue
-                gap = min(float(np.linalg.norm(np.maximum(0.0, np.maximum(b[0] - p, p - b[1])))) for b in boxes) - r
-                if gap < 0.01 or abs(s.surface_z(p, excl) - table) > 0.01:
+                gaps = [float(np.linalg.norm(np.maximum(0.0, np.maximum(b[0] - p, p - b[1])))) - r for b in boxes]
+                # clear of the sweep with room for a placement error (the `clear` predicate keeps 1 cm);
+                # near other objects a few millimetres will do
+                if gaps[0] < 0.015 or min(gaps[1:], default=1.0) < 0.004:
+                    continue
+                if abs(s.surface_z(p, excl) - table) > 0.01:
                     continue
                 hand = self._collision_cost(np.array([*(p + off[:2]), table + off[2]]), yaw, others)
                 if hand > 0.02:
                     continue
-                score = min(gap, 0.025) - 0.1 * radius - hand  # it is picked up again from here: stay near
+                # it is picked up again from here: stay near (the nearest spot is the same one every episode)
+                room = min(min(gaps[1:], default=1.0), self.spot_room) + min(gaps[0], 0.025)
+                score = room - 0.1 * float(np.linalg.norm(p - c)) - hand
                 if score > best_score:
                     best, best_score = p, score
         if best is None:

@@ -142,3 +142,22 @@ def test_takeover_expert_anchored_to_the_reset_pose_finishes_from_a_rotated_wris
     ep = record_expert(env, obs, info, noise_std=0.0, rng=np.random.default_rng(0), home_pose=anchor)
     assert ep["success"], f"ended after {ep['steps']} steps"
     assert ep["arrays"]["states"][0][0] > 0  # recorded from the mid-episode state on, not from a reset
+
+
+def test_relocation_clears_the_drawer_in_one_move(cached_env):
+    """Goal task 3 (bowl under the top drawer's sweep): one pick-and-place moves the bowl to a spot that
+    stays clear of the opened drawer after the release (init 0 used to need a second relocation), and the
+    drawer skill starts well within the episode."""
+    env = cached_env("B2FFLibero-Goal-v0", obs_mode="state", task_id=3)
+    obs, _ = env.reset(seed=0, options={"init_state_id": 0})
+    expert = ScriptedExpert(env)
+    releases, last, steps = 0, None, 0
+    while not expert.phase.startswith("drawer") and steps < 200:
+        obs, *_ = env.step(expert.act(obs))
+        steps += 1
+        releases += expert.phase == "relocate:release" and last != "relocate:release"
+        last = expert.phase
+    assert expert.phase.startswith("drawer"), f"still {expert.phase} after {steps} steps"
+    assert releases == 1
+    assert expert.scene.predicate(["clear", "akita_black_bowl_1", "wooden_cabinet_1_top_level"])
+    assert steps < 120
