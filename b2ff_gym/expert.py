@@ -1253,27 +1253,29 @@ class Relocate(PickPlace):
         others = np.array(others)
         best, best_score = None, -np.inf
         # a 1 cm grid: the free spots next to a drawer can be a couple of centimetres wide
-        for px in np.arange(-0.35, 0.151, 0.01):
-            for py in np.arange(-0.3, 0.301, 0.01):
-                p = np.array([px, py])
-                # within easy reach: farther out the arm reaches the drawer with its elbow straight and jams
-                if np.linalg.norm(p - ROBOT_BASE_XY) > 0.62:
-                    continue
-                gaps = [float(np.linalg.norm(np.maximum(0.0, np.maximum(b[0] - p, p - b[1])))) - r for b in boxes]
-                # clear of the sweep with room for a placement error (the `clear` predicate keeps 1 cm);
-                # near other objects a few millimetres will do
-                if gaps[0] < 0.015 or min(gaps[1:], default=1.0) < 0.004:
-                    continue
-                if abs(s.surface_z(p, excl) - table) > 0.01:
-                    continue
-                hand = self._collision_cost(np.array([*(p + off[:2]), table + off[2]]), yaw, others)
-                if hand > 0.02:
-                    continue
-                # it is picked up again from here: stay near (the nearest spot is the same one every episode)
-                room = min(min(gaps[1:], default=1.0), self.spot_room) + min(gaps[0], 0.025)
-                score = room - 0.1 * float(np.linalg.norm(p - c)) - hand
-                if score > best_score:
-                    best, best_score = p, score
+        gx, gy = np.meshgrid(np.arange(-0.35, 0.151, 0.01), np.arange(-0.3, 0.301, 0.01), indexing="ij")
+        grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        # the footprint's clearance from each box (the sweep first), per grid point
+        gaps = np.stack(
+            [np.linalg.norm(np.maximum(0.0, np.maximum(lo - grid, grid - hi)), axis=1) - r for lo, hi in boxes]
+        )
+        sweep_gap, other_gap = gaps[0], gaps[1:].min(axis=0) if len(gaps) > 1 else np.ones(len(grid))
+        # within easy reach (farther out the arm reaches the drawer with its elbow straight and jams); clear
+        # of the sweep with room for a placement error (the `clear` predicate keeps 1 cm); near other
+        # objects a few millimetres will do
+        ok = (np.linalg.norm(grid - ROBOT_BASE_XY, axis=1) <= 0.62) & (sweep_gap >= 0.015) & (other_gap >= 0.004)
+        for i in np.flatnonzero(ok):
+            p = grid[i]
+            if abs(s.surface_z(p, excl) - table) > 0.01:
+                continue
+            hand = self._collision_cost(np.array([*(p + off[:2]), table + off[2]]), yaw, others)
+            if hand > 0.02:
+                continue
+            # it is picked up again from here: stay near (the nearest spot is the same one every episode)
+            room = min(float(other_gap[i]), self.spot_room) + min(float(sweep_gap[i]), 0.025)
+            score = room - 0.1 * float(np.linalg.norm(p - c)) - hand
+            if score > best_score:
+                best, best_score = p, score
         if best is None:
             raise ValueError(f"no free table spot to move {self.obj} out of the way of {self.goal[2]}")
         return best
