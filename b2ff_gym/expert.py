@@ -212,6 +212,10 @@ class PickPlace(Skill):
 
     name = "pick_place"
     drop_gap: float | None = None  # release height over the target surface (None: the config's)
+    clearance: float | None = None  # carried object's bottom over what is on its way (None: the config's)
+    carry_above: float | None = None  # start the carry once the object's bottom is this high (None: at lift_z)
+    retreat_height = 0.08  # m: rise after the release
+    release_margin: float | None = None  # retreat once the fingers are this much wider than the grasp (None: open)
     min_part_depth = 0.01  # m: a part thinner than this across the fingers' faces is no grasp candidate
 
     def __init__(self, expert: ScriptedExpert, goal: list[str]) -> None:
@@ -457,6 +461,7 @@ class PickPlace(Skill):
                     self._restart()
                 else:
                     self.hold_offset = s.pos(self.obj) - s.eef
+                    self.lift_bottom = float(s.bounds(self.obj)[0][2])
                     self.lift_z = self._carry_z()
                     self.phase = "lift"
             return a
@@ -466,6 +471,8 @@ class PickPlace(Skill):
             a = x.move(target, yaw=self.grasp.yaw if self.grasp else None, grip=CLOSE, k=self.cfg.k_lift)
             if s.eef[2] > self.lift_z - 0.015:
                 self.phase = "carry"
+            elif self.carry_above is not None and s.bounds(self.obj)[0][2] > self.lift_bottom + self.carry_above:
+                self.phase = "carry"  # carry on rising toward lift_z while moving across
             return a
         if self.phase in ("carry", "lower"):
             xy, surf = self._target_point()
@@ -491,8 +498,11 @@ class PickPlace(Skill):
             return a
         if self.phase == "release":
             a = x.hold(grip=OPEN)
-            if s.width > MAX_WIDTH - 0.01 or (s.finger_speed < cfg.finger_settled and x.grip_cmd_held(OPEN)):
-                self.retreat_z = s.eef[2] + 0.08
+            opened = x.grip_cmd_held(OPEN)
+            clear = self.release_margin is not None and self.grasp is not None and opened
+            clear = clear and s.width > self.grasp.width + self.release_margin
+            if clear or s.width > MAX_WIDTH - 0.01 or (s.finger_speed < cfg.finger_settled and opened):
+                self.retreat_z = s.eef[2] + self.retreat_height
                 self.phase = "retreat"
             return a
         if self.phase == "retreat":
@@ -519,7 +529,8 @@ class PickPlace(Skill):
         # the hand (its box starts 2.4 cm above the eef, +-10.5 cm long) must clear fixtures too
         offset = s.eef[:2] - s.pos(self.obj)[:2]
         hand_top = travel_height(s, s.eef[:2], xy + offset, 0.11, skip={self.obj})
-        return float(max(tallest + self.cfg.clearance + bottom_below_eef, hand_top + 0.01 - 0.024))
+        clearance = self.cfg.clearance if self.clearance is None else self.clearance
+        return float(max(tallest + clearance + bottom_below_eef, hand_top + 0.01 - 0.024))
 
 
 ROBOT_BASE_XY = np.array([-0.66, 0.0])  # LIBERO's Panda base in every scene
@@ -629,6 +640,7 @@ class Drawer(Articulated):
     name = "drawer"
     PUSH_AWAY = 0.3  # push pose: share of "away from the robot" in the finger direction
     PUSH_TILT = 1.7  # push pose: share of "down"
+    upright_tol_deg = 25.0  # after the drawer: turn toward top-down until this close (the next approach turns the rest)
     OPEN_AWAY = 0.5  # pull grasp: share of "away from the robot" in the finger direction
 
     def __init__(self, expert: ScriptedExpert, goal: list[str], joint: str | None = None) -> None:
@@ -776,7 +788,7 @@ class Drawer(Articulated):
             return a
         if self.phase == "upright":  # back to top-down on the way to the reset pose, before the next skill
             a = x.move(x.home, yaw=0.0, grip=OPEN, k=1.0)
-            if x.yaw_error(0.0) < np.deg2rad(8):
+            if x.yaw_error(0.0) < np.deg2rad(self.upright_tol_deg):
                 return None
             return a
         raise AssertionError(self.phase)
@@ -1213,6 +1225,12 @@ class Relocate(PickPlace):
 
     name = "relocate"
     drop_gap = 0.04  # set down anywhere out of the way: a higher release saves the slow last centimetres
+    # a short hop across the table, and the drawer still to open in a 300-step episode: lower, rising while
+    # moving across, away as soon as the fingers clear the rim (18 fewer steps on Goal task 3, inits 0-9)
+    clearance = 0.02
+    carry_above = 0.015
+    release_margin = 0.02
+    retreat_height = 0.04
     spot_room = 0.012  # m: room from the other bodies up to which a spot scores better (beyond it nearness wins)
 
     def __init__(self, expert: ScriptedExpert, goal: list[str]) -> None:

@@ -147,7 +147,8 @@ def test_takeover_expert_anchored_to_the_reset_pose_finishes_from_a_rotated_wris
 def test_relocation_clears_the_drawer_in_one_move(cached_env):
     """Goal task 3 (bowl under the top drawer's sweep): one pick-and-place moves the bowl to a spot that
     stays clear of the opened drawer after the release (init 0 used to need a second relocation), and the
-    drawer skill starts well within the episode."""
+    drawer skill starts early: the short hop (low carry, rising while moving across, a quick release) takes
+    75 steps on this init, against 85 for a generic pick-and-place (the episode has 300 for everything)."""
     env = cached_env("B2FFLibero-Goal-v0", obs_mode="state", task_id=3)
     obs, _ = env.reset(seed=0, options={"init_state_id": 0})
     expert = ScriptedExpert(env)
@@ -160,4 +161,4 @@ def test_relocation_clears_the_drawer_in_one_move(cached_env):
     assert expert.phase.startswith("drawer"), f"still {expert.phase} after {steps} steps"
     assert releases == 1
     assert expert.scene.predicate(["clear", "akita_black_bowl_1", "wooden_cabinet_1_top_level"])
-    assert steps < 120
+    assert steps < 80
