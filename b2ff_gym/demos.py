@@ -304,18 +304,20 @@ def collect_demos(cfg: CollectConfig) -> list[Path]:
 
 
 def build_suite_file(cfg: CollectConfig, suite: str, tasks: list[int]) -> Path:
-    """Merge the suite's successful shards (at most ``n_demos`` per task) into ``<out>/<suite>.hdf5``."""
+    """Merge the suite's successful shards (at most ``n_demos`` per task of ``tasks``) into
+    ``<out>/<suite>.hdf5``. Other tasks with shards in the directory stay in the file with all their demos:
+    recollecting one task into a full directory updates that task and keeps the others."""
     import h5py
 
     done = _done_shards(cfg.out, suite)
     d = shard_dir(cfg.out, suite)
     keep: list[dict[str, Any]] = []
     stats = {}
-    for t in tasks:
+    for t in sorted(set(tasks) | {t for (t, _, _) in done}):
         mine = sorted(
             (s for (tt, _, _), s in done.items() if tt == t), key=lambda s: (s["attempt"], s["init_state_id"])
         )
-        succ = [s for s in mine if s["success"]][: cfg.n_demos]
+        succ = [s for s in mine if s["success"]][: cfg.n_demos if t in tasks else None]
         keep += succ
         stats[str(t)] = {
             "demos": len(succ),

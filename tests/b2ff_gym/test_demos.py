@@ -117,6 +117,19 @@ def test_killed_collection_resumes_to_the_same_demos(collected, tmp_path):
             np.testing.assert_array_equal(a[k][name], b[k][name])
 
 
+def test_collecting_one_task_keeps_the_other_tasks_in_the_suite_file(collected, tmp_path):
+    """Recollecting (or adding) one task into a directory that holds another task's shards rebuilds the
+    suite file with both: ``--tasks 1`` must not drop task 0's demos from ``<out>/<suite>.hdf5``."""
+    import shutil
+
+    out = tmp_path / "more"
+    shutil.copytree(collected / "shards", out / "shards")
+    collect_demos(CollectConfig(suites=(TASK[0],), tasks=(TASK[1] + 1,), n_demos=1, workers=1, out=out))
+    with h5py.File(out / f"{TASK[0]}.hdf5", "r") as f:
+        tasks = sorted(int(g.attrs["task_id"]) for g in f["data"].values())
+    assert tasks == [TASK[1], TASK[1], TASK[1] + 1]
+
+
 def test_sampled_placements_keep_the_standard_init_states_held_out(tmp_path, cached_env):
     """``placements="sampled"``: demos start from fresh seeded LIBERO placements (not one of the 50
     standard init states), reproducibly; the two modes never mix in one output dir."""
