@@ -148,7 +148,7 @@ def test_relocation_clears_the_drawer_in_one_move(cached_env):
     """Goal task 3 (bowl under the top drawer's sweep): one pick-and-place moves the bowl to a spot that
     stays clear of the opened drawer after the release (init 0 used to need a second relocation), and the
     drawer skill starts early: the short hop (low carry, rising while moving across, a quick release) takes
-    75 steps on this init, against 85 for a generic pick-and-place (the episode has 300 for everything)."""
+    75 steps on this init, against 86 for a generic pick-and-place (the episode has 300 for everything)."""
     env = cached_env("B2FFLibero-Goal-v0", obs_mode="state", task_id=3)
     obs, _ = env.reset(seed=0, options={"init_state_id": 0})
     expert = ScriptedExpert(env)
