@@ -313,7 +313,7 @@ def build_suite_file(cfg: CollectConfig, suite: str, tasks: list[int]) -> Path:
     d = shard_dir(cfg.out, suite)
     keep: list[dict[str, Any]] = []
     stats = {}
-    for t in sorted(set(tasks) | {t for (t, _, _) in done}):
+    for t in sorted(set(tasks) | {task for (task, _, _) in done}):
         mine = sorted(
             (s for (tt, _, _), s in done.items() if tt == t), key=lambda s: (s["attempt"], s["init_state_id"])
         )

@@ -498,10 +498,10 @@ class PickPlace(Skill):
             return a
         if self.phase == "release":
             a = x.hold(grip=OPEN)
-            opened = x.grip_cmd_held(OPEN)
-            clear = self.release_margin is not None and self.grasp is not None and opened
-            clear = clear and s.width > self.grasp.width + self.release_margin
-            if clear or s.width > MAX_WIDTH - 0.01 or (s.finger_speed < cfg.finger_settled and opened):
+            g, opened = self.grasp, x.grip_cmd_held(OPEN)
+            assert g is not None
+            past_rim = self.release_margin is not None and s.width > g.width + self.release_margin
+            if (opened and past_rim) or s.width > MAX_WIDTH - 0.01 or (s.finger_speed < cfg.finger_settled and opened):
                 self.retreat_z = s.eef[2] + self.retreat_height
                 self.phase = "retreat"
             return a
@@ -1275,7 +1275,7 @@ class Relocate(PickPlace):
         grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
         # the footprint's clearance from each box (the sweep first), per grid point
         gaps = np.stack(
-            [np.linalg.norm(np.maximum(0.0, np.maximum(lo - grid, grid - hi)), axis=1) - r for lo, hi in boxes]
+            [np.linalg.norm(np.maximum(0.0, np.maximum(b_lo - grid, grid - b_hi)), axis=1) - r for b_lo, b_hi in boxes]
         )
         sweep_gap, other_gap = gaps[0], gaps[1:].min(axis=0) if len(gaps) > 1 else np.ones(len(grid))
         # within easy reach (farther out the arm reaches the drawer with its elbow straight and jams); clear
