@@ -52,15 +52,18 @@ def init_states(libero_name: str, task_id: int) -> np.ndarray:
     return states
 
 
-def make_raw_env(bddl_file: str, *, render: bool, camera_height: int = 128, camera_width: int = 128) -> Any:
+def make_raw_env(
+    bddl_file: str, *, render: bool, camera_height: int = 128, camera_width: int = 128, fast_step: bool = True
+) -> Any:
     """LIBERO's ControlEnv with no camera observables (we render ourselves, only when asked).
 
-    ``render=False`` creates no renderer at all (the fast path). ``hard_reset=False`` keeps the model
-    between resets (2-3 s -> 0.03 s).
+    ``render=False`` creates no renderer at all. ``hard_reset=False`` keeps the model between resets
+    (2-3 s -> 0.03 s). ``fast_step`` installs :mod:`b2ff_gym.fast_step` (bitwise LIBERO's step, faster);
+    ``False`` keeps LIBERO's own step.
     """
     from libero.libero.envs.env_wrapper import ControlEnv
 
-    return ControlEnv(
+    env = ControlEnv(
         bddl_file_name=bddl_file,
         use_camera_obs=False,
         has_renderer=False,
@@ -71,6 +74,11 @@ def make_raw_env(bddl_file: str, *, render: bool, camera_height: int = 128, came
         horizon=_RAW_HORIZON,
         ignore_done=True,
     )
+    if fast_step:
+        from b2ff_gym import fast_step as _fast_step
+
+        _fast_step.install(env)
+    return env
 
 
 def fixture_xml_poses(robosuite_env: Any) -> list[tuple[int, np.ndarray, np.ndarray]]:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 from typing import Any
 
 import gymnasium as gym
@@ -57,6 +58,9 @@ class B2FFLiberoEnv(gym.Env):
         camera_height, camera_width, agentview_camera, wrist_camera: rendering.
         render_mode: ``"rgb_array"`` returns the upright agentview frame (works with RecordVideo).
         failure_types, failure_bins, failure_step_range: restrict what is *sampled*.
+        fast_step: run LIBERO's control step through :mod:`b2ff_gym.fast_step` (bitwise the same
+            trajectories, observations and snapshots, faster); ``False`` runs LIBERO's own step.
+            Default: on, unless the environment variable ``B2FF_FAST_STEP=0``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -79,6 +83,7 @@ class B2FFLiberoEnv(gym.Env):
         failure_types: tuple[str, ...] | list[str] | None = None,
         failure_bins: dict[str, tuple[int, ...]] | None = None,
         failure_step_range: tuple[int, int] | None = None,
+        fast_step: bool | None = None,
     ) -> None:
         self.suite = get_suite(suite)
         if obs_mode not in OBS_MODES:
@@ -105,6 +110,7 @@ class B2FFLiberoEnv(gym.Env):
         self.failure_bins = failure_bins
         self.failure_step_range = tuple(failure_step_range or self.suite.failure_step_range)
         self._needs_renderer = obs_mode != "state" or render_mode is not None
+        self.fast_step = fast_step_default() if fast_step is None else bool(fast_step)
 
         # Observation layout: object slots then articulation joints, padded to the suite maximum
         # unless the task is fixed (see README "Observations").
@@ -139,7 +145,7 @@ class B2FFLiberoEnv(gym.Env):
         info = _libero.task_info(self.suite.libero_name, task_id)
         h, w = self.camera_size
         self._raw = _libero.make_raw_env(
-            info["bddl_file"], render=self._needs_renderer, camera_height=h, camera_width=w
+            info["bddl_file"], render=self._needs_renderer, camera_height=h, camera_width=w, fast_step=self.fast_step
         )
         self._raw.seed(0)
         self._raw.reset()  # the one slow (model-building) reset per task
@@ -676,6 +682,14 @@ class B2FFLiberoEnv(gym.Env):
             if n != obj and np.linalg.norm(objs_after[n][:2] - objs_before[n][:2]) > OTHER_OBJECT_TOL:
                 return None, f"moved {n} too"
         return applied, ""
+
+
+def fast_step_default() -> bool:
+    """``B2FF_FAST_STEP=0`` in the environment turns the fast step off for envs that do not choose."""
+    value = os.environ.get("B2FF_FAST_STEP", "1").strip().lower()
+    if value not in ("0", "1", "false", "true", "off", "on"):
+        raise ValueError(f"B2FF_FAST_STEP={value!r} is not one of 0, 1 (false/true, off/on)")
+    return value in ("1", "true", "on")
 
 
 def _goal_objects(meta: dict[str, Any]) -> list[tuple[list[str], str]]:

@@ -1,0 +1,385 @@
+"""A faster LIBERO / robosuite control step that is bitwise identical to LIBERO's own.
+
+One robosuite control step (``MujocoEnv.step``, 25 substeps at 20 Hz) runs, per substep,
+``sim.forward()``, the controller's ``update()`` (a second ``sim.forward()``), then ``mj_step`` (a third
+forward plus the integration), and updates every observable. The physics proper is one forward and one
+integration. :func:`install` replaces, on one env *instance*, only what can be shown to give the same
+bits, and leaves LIBERO's classes untouched (raw LIBERO stays available for comparison):
+
+* **No repeated position/velocity stages.** Within a substep, qpos, qvel, mocap and the model are not
+  written between the step's own forward (F1), the controller's forward (F2) and the forward inside
+  ``mj_step`` (F3): the controller only reads kinematics, then writes ``ctrl``. MuJoCo's position and
+  velocity stages (kinematics, collision, mass matrix, constraint rows, passive forces, position and
+  velocity sensors) are functions of exactly those inputs, so F2 and F3 recompute bits they already have.
+  F2 becomes ``mj_forwardSkip(mjSTAGE_VEL)`` and ``mj_step`` becomes ``mj_checkPos`` + ``mj_checkVel`` +
+  ``mj_step2`` (MuJoCo's documented ``mj_step1``/``mj_step2`` split; ``mj_step1`` is the part already
+  done). The acceleration stage (actuation, constraint solver, acceleration sensors) still runs in each
+  of F1, F2 and F3: its result depends on ``ctrl`` and on the solver's warm start, which each forward
+  rewrites, so skipping one would change the last bits. As a guard, qpos/qvel/act/mocap are compared
+  with their values at F1 before each skip (a few microseconds); any difference (or a check that
+  resets a bad state) falls back to the full call.
+* **Controller constants cached.** ``update()`` looked the eef site up by name twice and computed the
+  site Jacobian four times (two for the Jacobians, two inside the velocity helpers): the same
+  ``mj_jacSite`` is now called once for both halves, and ``torque_limits`` / ``action_dim`` /
+  ``action_limits`` (recomputed from the model on every substep) are read once per install: they
+  depend only on the model's actuator ranges, which never change within a built model.
+* **Observables updated lazily.** Every observable adds ``model_timestep`` to its timer on each
+  substep and samples once per period. When all enabled observables share one timer state (LIBERO's
+  do: same rate, no delay), the timer is advanced once per substep in Python and the real update loop
+  runs only on the substeps where one of them samples or wraps; before that, every timer is set to
+  the same sequentially accumulated float it would have had, and again at the end of the step, so
+  ``snapshot()`` sees exactly LIBERO's timers. A group that is not uniform uses LIBERO's loop.
+
+Exactness is claimed for the pinned physics (mujoco 2.3.7) and checked step by step against LIBERO's
+own step by ``tests/b2ff_gym/test_fast_step.py`` (CI sample) and ``benchmarks/fast_step_identity.py``
+(at scale). Anything that writes the sim between steps (restore, ``render_state``, injections, task
+switches) needs no invalidation: no cache outlives a call of ``step``, apart from the per-model
+constants above, and a new task builds a new env (and a new install).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import mujoco
+import numpy as np
+from robosuite.controllers.osc import OperationalSpaceController
+from robosuite.utils.control_utils import nullspace_torques, opspace_matrices, orientation_error
+
+_SKIP_POS_VEL = int(mujoco.mjtStage.mjSTAGE_VEL)
+_BAD_STATE_WARNINGS = (int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL))
+_SPLIT_INTEGRATORS = (int(mujoco.mjtIntegrator.mjINT_EULER), int(mujoco.mjtIntegrator.mjINT_IMPLICIT))
+
+
+class FastStep:
+    """The fast path installed on one robosuite env (``ControlEnv.env``); see the module docstring."""
+
+    def __init__(self, env: Any) -> None:
+        self.env = env
+        self.n_substeps = int(env.control_timestep / env.model_timestep)
+        self.stats = {"substeps": 0, "skipped_forwards": 0, "split_steps": 0, "fallbacks": 0, "observable_loops": 0}
+        self._in_substep = False
+        self._f1: tuple[bytes, bytes] | None = None
+        self._orig_env_step = env.step
+        self._orig_update_observables = env._update_observables
+        self.sim: Any = None
+        env.step = self.step
+        self._bind()
+
+    def _bind(self) -> None:
+        """(Re)attach to the env's current sim and robots. robosuite builds a new controller on every
+        reset and a new sim on a hard reset; each step checks identities and re-binds, so nothing cached
+        refers to an object the env no longer uses."""
+        env = self.env
+        if env.sim is not self.sim:
+            self.sim = env.sim
+            self.model, self.data = env.sim.model._model, env.sim.data._data
+            self.split_ok = int(self.model.opt.integrator) in _SPLIT_INTEGRATORS
+            self.sim.forward = self.forward
+            self.sim.step = self.sim_step
+        for robot in env.robots:
+            b = robot.__dict__.get("_b2ff_binding")
+            if b is None or b.controller is not robot.controller or b.sim is not robot.sim:
+                _RobotBinding(robot)
+
+    def _bound(self) -> bool:
+        env = self.env
+        return env.sim is self.sim and all(
+            (b := r.__dict__.get("_b2ff_binding")) is not None and b.controller is r.controller and b.sim is r.sim
+            for r in env.robots
+        )
+
+    # ------------------------------------------------------------------ MuJoCo calls
+    def _inputs(self) -> tuple[bytes, bytes]:
+        # Raw bytes: a bitwise comparison (stricter than ==, which equates -0.0 and 0.0), and cheap.
+        d = self.data
+        return d.qpos.tobytes(), d.qvel.tobytes() + d.act.tobytes() + d.mocap_pos.tobytes() + d.mocap_quat.tobytes()
+
+    def _unchanged(self) -> bool:
+        """True when a forward now would see bitwise the inputs F1 saw: qpos/qvel/act/mocap as F1 left
+        them, and quaternions that MuJoCo's forward would not re-normalise (it writes the normalised
+        quaternions back into qpos, and normalising an already normalised one can move its last bit)."""
+        d, f1 = self.data, self._f1
+        if f1 is None:
+            return False
+        q = d.qpos.copy()
+        mujoco.mj_normalizeQuat(self.model, q)
+        return (q.tobytes() == f1[0]) and (self._inputs() == f1)
+
+    def forward(self) -> None:
+        """``sim.forward()``: F2 of a substep skips the position/velocity stages F1 computed."""
+        if self._in_substep and self._unchanged():
+            mujoco.mj_forwardSkip(self.model, self.data, _SKIP_POS_VEL, 0)
+            self.stats["skipped_forwards"] += 1
+        else:
+            mujoco.mj_forward(self.model, self.data)
+
+    def sim_step(self, with_udd: bool = True) -> None:
+        """``sim.step()``: ``mj_step`` = checkPos, checkVel, forward, checkAcc, integrate; with the
+        position/velocity stages already computed for this state that is checkPos, checkVel, mj_step2."""
+        m, d = self.model, self.data
+        if not (self._in_substep and self.split_ok and self._unchanged()):
+            self.stats["fallbacks"] += 1
+            mujoco.mj_step(m, d)
+            return
+        warned = [d.warning[w].number for w in _BAD_STATE_WARNINGS]
+        mujoco.mj_checkPos(m, d)
+        mujoco.mj_checkVel(m, d)
+        if [d.warning[w].number for w in _BAD_STATE_WARNINGS] != warned:
+            # The checks reset a diverged state: recompute everything from it, as mj_step's own forward
+            # would (its checks now pass, so calling mj_step repeats nothing).
+            self.stats["fallbacks"] += 1
+            mujoco.mj_step(m, d)
+            return
+        mujoco.mj_step2(m, d)
+        self.stats["split_steps"] += 1
+
+    # ------------------------------------------------------------------ the control step
+    def step(self, action: Any) -> tuple[Any, float, bool, dict]:
+        """``BDDLBaseDomain.step`` -> ``MujocoEnv.step`` with the shortcuts above (same call order)."""
+        env = self.env
+        if env.viewer is not None:  # on-screen viewers (not used by b2ff) keep LIBERO's step
+            return self._orig_env_step(action)
+        if env.action_dim == 4 and len(action) > 4:  # BDDLBaseDomain.step: OSC_POSITION conversion
+            action = np.concatenate((np.array(action)[:3], np.array(action)[-1:]), axis=-1)
+        if env.done:
+            raise ValueError("executing action in terminated episode")
+        if not self._bound():
+            self._bind()
+        env.timestep += 1
+        obs_group = _ObservableGroup.of(env)
+        policy_step = True
+        for _ in range(self.n_substeps):
+            mujoco.mj_forward(self.model, self.data)  # F1 = sim.forward()
+            self._f1 = self._inputs()
+            self._in_substep = True
+            try:
+                env._pre_action(action, policy_step)  # controller: F2 via self.forward
+                self.sim_step()
+            finally:
+                self._in_substep = False
+                self._f1 = None
+            self.stats["substeps"] += 1
+            if obs_group is None:
+                self._orig_update_observables()
+                self.stats["observable_loops"] += 1
+            elif obs_group.tick():
+                self._orig_update_observables()
+                self.stats["observable_loops"] += 1
+                obs_group.reload()
+                if not obs_group.uniform():
+                    obs_group = None
+            policy_step = False
+        if obs_group is not None:
+            obs_group.flush()
+        env.cur_time += env.control_timestep
+        reward, done, info = env._post_action(action)
+        obs = env._get_observations()
+        done = env._check_success()  # BDDLBaseDomain.step
+        return obs, reward, done, info
+
+    def uninstall(self) -> None:
+        """Put LIBERO's own step back on this env (for comparisons: raw LIBERO in the same process)."""
+        env = self.env
+        env.step = self._orig_env_step
+        for name in ("forward", "step"):
+            self.sim.__dict__.pop(name, None)
+        for robot in env.robots:
+            b = robot.__dict__.pop("_b2ff_binding", None)
+            robot.__dict__.pop("control", None)
+            if b is not None:
+                b.controller.__dict__.pop("update", None)
+        env.__dict__.pop("_b2ff_fast_step", None)
+
+
+class _ObservableGroup:
+    """The enabled observables of an env when they all share one timer state (see module docstring)."""
+
+    def __init__(self, env: Any, members: list[Any]) -> None:
+        self.members = members
+        self.dt = env.model_timestep
+        self.reload()
+
+    @classmethod
+    def of(cls, env: Any) -> _ObservableGroup | None:
+        members = [o for o in env._observables.values() if o._enabled]
+        if not members:
+            return None
+        group = cls(env, members)
+        return group if group.uniform() else None
+
+    def reload(self) -> None:
+        o = self.members[0]
+        self.t = o._time_since_last_sample
+        self.sampled = o._sampled
+        self.delay = o._current_delay
+        self.period = o._sampling_timestep
+
+    def uniform(self) -> bool:
+        key = (self.t, self.sampled, self.delay, self.period)
+        return all(
+            (o._time_since_last_sample, o._sampled, o._current_delay, o._sampling_timestep) == key
+            and type(o._time_since_last_sample) is type(self.t)
+            for o in self.members
+        )
+
+    def tick(self) -> bool:
+        """Advance the shared timer by one substep; True (timers written back, nothing advanced) when
+        this substep samples or wraps, so that the real update loop must run."""
+        t = self.t + self.dt
+        if (not self.sampled and self.period - self.delay >= t) or t >= self.period:
+            self.flush()
+            return True
+        self.t = t
+        return False
+
+    def flush(self) -> None:
+        for o in self.members:
+            o._time_since_last_sample = self.t
+
+
+_FAST_ROBOT_CLASSES: dict[type, type] = {}
+
+
+def _fast_robot_class(cls: type) -> type:
+    """``cls`` with ``torque_limits`` / ``action_limits`` / ``action_dim`` read from the robot's binding:
+    pure functions of the model's actuator ranges and the controller's limits, which a built model
+    never changes, read once per binding instead of on every substep."""
+    if getattr(cls, "_b2ff_fast", False):
+        return cls
+    if cls not in _FAST_ROBOT_CLASSES:
+
+        def cached(name: str) -> property:
+            orig = getattr(cls, name)
+
+            def get(self: Any) -> Any:
+                b = self.__dict__.get("_b2ff_binding")
+                if b is None or b.controller is not self.controller or b.sim is not self.sim:
+                    return orig.fget(self)
+                return b.constants[name]
+
+            return property(get)
+
+        names = ("torque_limits", "action_limits", "action_dim")
+        _FAST_ROBOT_CLASSES[cls] = type(cls.__name__, (cls,), {"_b2ff_fast": True, **{n: cached(n) for n in names}})
+    return _FAST_ROBOT_CLASSES[cls]
+
+
+class _RobotBinding:
+    """One robot's controller and sim with the lean methods attached (see the module docstring)."""
+
+    def __init__(self, robot: Any) -> None:
+        robot.__dict__.pop("_b2ff_binding", None)
+        robot.__dict__.pop("control", None)
+        orig_cls = type(robot)
+        robot.__class__ = _fast_robot_class(orig_cls)
+        self.controller, self.sim = robot.controller, robot.sim
+        # computed by robosuite's own properties, with no binding in place yet
+        self.constants = {n: getattr(robot, n) for n in ("torque_limits", "action_limits", "action_dim")}
+        c = self.controller
+        c.update = _controller_update(c)
+        lean = (
+            isinstance(c, OperationalSpaceController)
+            and c.interpolator_pos is None
+            and c.interpolator_ori is None
+            and type(c).run_controller is OperationalSpaceController.run_controller
+            and type(c).torque_compensation is OperationalSpaceController.torque_compensation
+            and robot.has_gripper
+            and getattr(type(robot).control, "__qualname__", "") == "SingleArm.control"
+        )
+        if lean:
+            robot.control = _robot_control(robot, robot.control, self.constants["torque_limits"])
+        robot._b2ff_binding = self
+
+
+def _controller_update(c: Any):
+    """robosuite ``Controller.update`` with the eef site id looked up once and one ``mj_jacSite`` call
+    for both Jacobian halves (``mj_jacSite`` fills each half from the same ``cdof`` independently)."""
+    sim = c.sim
+    model, data = sim.model._model, sim.data._data
+    sid = sim.model.site_name2id(c.eef_name)
+    nv = model.nv
+    qpos_index, qvel_index = c.qpos_index, c.qvel_index
+
+    def update(force: bool = False) -> None:
+        if c.new_update or force:
+            sim.forward()
+            c.ee_pos = np.array(data.site_xpos[sid])
+            c.ee_ori_mat = np.array(data.site_xmat[sid].reshape([3, 3]))
+            jacp = np.zeros((3, nv))
+            jacr = np.zeros((3, nv))
+            mujoco.mj_jacSite(model, data, jacp, jacr, sid)
+            qvel = data.qvel
+            c.ee_pos_vel = np.dot(jacp, qvel)
+            c.ee_ori_vel = np.dot(jacr, qvel)
+            c.joint_pos = qpos_index_take(data.qpos, qpos_index)
+            c.joint_vel = qpos_index_take(qvel, qvel_index)
+            c.J_pos = jacp[:, qvel_index]
+            c.J_ori = jacr[:, qvel_index]
+            c.J_full = np.vstack([c.J_pos, c.J_ori])
+            mass_matrix = np.ndarray(shape=(nv, nv), dtype=np.float64, order="C")
+            mujoco.mj_fullM(model, mass_matrix, data.qM)
+            c.mass_matrix = mass_matrix[qvel_index, :][:, qvel_index]
+            c.new_update = False
+
+    return update
+
+
+def qpos_index_take(values: np.ndarray, index: Any) -> np.ndarray:
+    """``np.array(values[index])``: a copy of the indexed entries (fancy indexing already copies)."""
+    out = values[index]
+    return out if isinstance(index, (list, np.ndarray)) else np.array(out)
+
+
+def _osc_torques(c: Any) -> np.ndarray:
+    """``OperationalSpaceController.run_controller`` for fixed impedance without interpolators: the same
+    numpy operations on the same operands in the same order, minus the defensive copies."""
+    c.update()
+    ori_error = orientation_error(c.goal_ori, c.ee_ori_mat)
+    desired_force = np.multiply(c.goal_pos - c.ee_pos, c.kp[0:3]) + np.multiply(-c.ee_pos_vel, c.kd[0:3])
+    desired_torque = np.multiply(ori_error, c.kp[3:6]) + np.multiply(-c.ee_ori_vel, c.kd[3:6])
+    lambda_full, lambda_pos, lambda_ori, nullspace_matrix = opspace_matrices(c.mass_matrix, c.J_full, c.J_pos, c.J_ori)
+    if c.uncoupling:
+        decoupled_wrench = np.concatenate([np.dot(lambda_pos, desired_force), np.dot(lambda_ori, desired_torque)])
+    else:
+        decoupled_wrench = np.dot(lambda_full, np.concatenate([desired_force, desired_torque]))
+    c.torques = np.dot(c.J_full.T, decoupled_wrench) + c.torque_compensation
+    c.torques += nullspace_torques(c.mass_matrix, nullspace_matrix, c.initial_joint, c.joint_pos, c.joint_vel)
+    c.new_update = True  # Controller.run_controller
+    return c.torques
+
+
+def _robot_control(robot: Any, original: Any, torque_limits: tuple[np.ndarray, np.ndarray]):
+    """``SingleArm.control`` for the substeps between policy steps (no new goal, no history buffers);
+    policy steps run robosuite's own method. Gripper actuator ids and their ctrlrange bias/weight are
+    constants of the model, computed once with robosuite's own expressions."""
+    c, gripper, sim = robot.controller, robot.gripper, robot.sim
+    ctrl = sim.data._data.ctrl
+    cdim, adim = c.control_dim, robot.action_dim
+    low, high = torque_limits
+    arm_idx = robot._ref_joint_actuator_indexes
+    grip_idx = [sim.model.actuator_name2id(a) for a in gripper.actuators]
+    ctrl_range = sim.model.actuator_ctrlrange[grip_idx]
+    bias = 0.5 * (ctrl_range[:, 1] + ctrl_range[:, 0])
+    weight = 0.5 * (ctrl_range[:, 1] - ctrl_range[:, 0])
+
+    def control(action: Any, policy_step: bool = False) -> None:
+        if policy_step or robot.controller is not c:
+            return original(action, policy_step=True)
+        assert len(action) == adim, f"environment got invalid action dimension -- expected {adim}, got {len(action)}"
+        robot.torques = np.clip(_osc_torques(c), low, high)
+        ctrl[grip_idx] = bias + weight * gripper.format_action(action[cdim:])
+        ctrl[arm_idx] = robot.torques
+
+    return control
+
+
+def install(raw_env: Any) -> FastStep:
+    """Install the fast step on a LIBERO ``ControlEnv`` (or a robosuite env); returns the handle."""
+    env = getattr(raw_env, "env", raw_env)
+    existing = getattr(env, "_b2ff_fast_step", None)
+    if existing is not None:
+        return existing
+    fast = FastStep(env)
+    env._b2ff_fast_step = fast
+    return fast
