@@ -1,141 +1,167 @@
-"""Raw LIBERO vs B2FFLiberoEnv with the same actions: step, reset and chunked-rgb throughput.
+"""Simulation speed: raw LIBERO, ``B2FFLiberoEnv`` on LIBERO's step, and on the fast step (``b2ff_gym.fast_step``).
 
-    .venv/bin/python benchmarks/env_speed.py [--steps 300] [--out runs/bench/env_speed.json]
+    .venv/bin/python benchmarks/env_speed.py [--steps 300] [--suite Goal --task 1] [--out runs/bench/env_speed.json]
 
-Rows:
-  state step     raw ControlEnv (no renderer)          vs our obs_mode="state", single steps
-  overhead       time inside raw LIBERO's step vs our whole step, on the same trajectory
-  rgb step       raw OffScreenRenderEnv (2 cameras)    vs our obs_mode="rgb+state", single steps
-  rgb chunk L=10 -                                     vs our obs_mode="rgb+state", action_chunk=10
-  reset          raw hard reset + set_init_state       vs our reset (init state + 10 settle steps)
-Targets (issue 2): state overhead <= 5 %, reset <= 0.5 s, chunked rgb >= 5x per-step rgb.
+All rows run in one process, one after the other, on the same actions (seeded Gaussian, random gripper):
+
+  state step   raw LIBERO ControlEnv (its own step, no renderer) | B2FFLiberoEnv(fast_step=False) | fast
+  physics      pure ``mj_step`` x substeps, from the states the fast run visited (same scene, same trajectory):
+               the ratio step time / physics is how close a step is to its physics
+  rgb step     per-step rgb+state (2 cameras, 128 px): LIBERO's step vs fast
+  rgb chunk    rgb+state with action_chunk=10 (renders once per chunk): LIBERO's step vs fast
+  reset        B2FFLiberoEnv reset (cached model, init state, 10 settle steps): LIBERO's step vs fast
+
+Writes ``--out`` (JSON) and appends a dated section to ``benchmarks/results/env_speed.md``.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import os
+import platform
+import sys
 import time
 from pathlib import Path
 
-import gymnasium as gym
+import mujoco
 import numpy as np
 
 import b2ff_gym
 from b2ff_gym import _libero
+from b2ff_gym.env import B2FFLiberoEnv
+from b2ff_gym.suites import get_suite
 
-SUITE, TASK = "libero_goal", 1
-
-
-def _actions(n: int) -> np.ndarray:
-    a = np.random.default_rng(0).normal(0, 0.3, (n, 7))
-    a[:, 3:6] = 0
-    return np.clip(a, -1, 1)
+_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 
 
-def _time_raw_steps(render: bool, actions: np.ndarray) -> float:
-    from libero.libero.envs.env_wrapper import ControlEnv, OffScreenRenderEnv
+def _actions(n: int, chunk: int | None = None) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    a = np.clip(rng.normal(0.0, 0.4, (n, 7)), -1.0, 1.0)
+    a[:, 6] = np.where(rng.random(n) < 0.5, -1.0, 1.0)
+    return a if chunk is None else a.reshape(-1, chunk, 7)
 
-    bddl = _libero.task_info(SUITE, TASK)["bddl_file"]
-    cls = OffScreenRenderEnv if render else ControlEnv
-    kw = {} if render else {"use_camera_obs": False, "has_offscreen_renderer": False}
-    env = cls(bddl_file_name=bddl, camera_heights=128, camera_widths=128, **kw)
-    env.reset()
-    env.set_init_state(_libero.init_states(SUITE, TASK)[0])
+
+def _time_raw(libero_name: str, task: int, actions: np.ndarray) -> float:
+    """s per control step of LIBERO's own ControlEnv (state only), after 5 warm-up steps."""
+    raw = _libero.make_raw_env(_libero.task_info(libero_name, task)["bddl_file"], render=False, fast_step=False)
+    raw.seed(0)
+    raw.reset()
+    raw.set_init_state(_libero.init_states(libero_name, task)[0])
     for a in actions[:5]:
-        env.step(a)
+        raw.step(a)
     t = time.perf_counter()
     for a in actions:
-        env.step(a)
+        raw.step(a)
     dt = (time.perf_counter() - t) / len(actions)
-    # the raw hard reset LIBERO does by default, + init state
-    t = time.perf_counter()
-    for i in range(3):
-        env.reset()
-        env.set_init_state(_libero.init_states(SUITE, TASK)[i])
-    reset_s = (time.perf_counter() - t) / 3
-    env.close()
-    return dt, reset_s
+    raw.close()
+    return dt
 
 
-def _time_ours(obs_mode: str, chunk: int | None, actions: np.ndarray) -> tuple[float, float, float]:
-    """(s per sim step, s per reset, s per sim step spent inside raw LIBERO's step) on one trajectory."""
-    env = gym.make("B2FFLibero-Goal-v0", obs_mode=obs_mode, action_chunk=chunk, horizon=10_000)
-    env.reset(seed=0, options={"task_id": TASK, "init_state_id": 0})
-    raw = env.unwrapped.raw_env
-    inner = [0.0]
-    raw_step = raw.step
-
-    def timed_step(a):
-        t0 = time.perf_counter()
-        out = raw_step(a)
-        inner[0] += time.perf_counter() - t0
-        return out
-
-    raw.step = timed_step  # same trajectory, so the overhead is ours alone
-    L = chunk or 1
-    batches = actions.reshape(-1, L, 7) if chunk else actions
-    for b in batches[:2]:
+def _time_env(
+    suite: str, task: int, actions: np.ndarray, *, fast: bool, obs_mode: str, chunk: int | None, record: bool = False
+) -> dict:
+    """s per sim step of B2FFLiberoEnv, s per reset, and (``record``) the MuJoCo state before each step."""
+    env = B2FFLiberoEnv(suite, obs_mode=obs_mode, action_chunk=chunk, horizon=100_000, fast_step=fast)
+    env.reset(seed=0, options={"task_id": task, "init_state_id": 0})
+    model, data = env.raw_env.env.sim.model._model, env.raw_env.env.sim.data._data
+    for b in actions[:2]:
         env.step(b)
-    inner[0] = 0.0
+    states = []
     t = time.perf_counter()
-    for b in batches:
+    for b in actions:
+        if record:
+            t_rec = time.perf_counter()
+            s = np.empty(mujoco.mj_stateSize(model, _STATE))
+            mujoco.mj_getState(model, data, s, _STATE)
+            states.append(s)
+            t += time.perf_counter() - t_rec  # recording is not the step's cost
         env.step(b)
-    dt = (time.perf_counter() - t) / len(actions)  # per sim step
-    inner_dt = inner[0] / len(actions)
+    steps = len(actions) * (chunk or 1)
+    dt = (time.perf_counter() - t) / steps
     t = time.perf_counter()
     for i in range(10):
-        env.reset(options={"task_id": TASK, "init_state_id": i})
+        env.reset(options={"task_id": task, "init_state_id": i})
     reset_s = (time.perf_counter() - t) / 10
+    out = {"step_s": dt, "reset_s": reset_s}
+    out["n_substeps"] = int(env.raw_env.env.control_timestep / env.raw_env.env.model_timestep)
+    if record:  # pure physics from the same states: mj_step x substeps, with the step's last ctrl
+        t_phys = 0.0
+        for s in states:
+            mujoco.mj_setState(model, data, s, _STATE)
+            t0 = time.perf_counter()
+            for _ in range(out["n_substeps"]):
+                mujoco.mj_step(model, data)
+            t_phys += time.perf_counter() - t0
+        out["physics_s"] = t_phys / len(states)
     env.close()
-    return dt, reset_s, inner_dt
+    return out
 
 
 def main() -> None:
-    p = argparse.ArgumentParser()
-    p.add_argument("--steps", type=int, default=300)
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--steps", type=int, default=300, help="control steps per state-mode row (rgb rows use a third)")
+    p.add_argument("--suite", default="Goal")
+    p.add_argument("--task", type=int, default=1)
     p.add_argument("--out", type=Path, default=Path("runs/bench/env_speed.json"))
+    p.add_argument("--results", type=Path, default=Path("benchmarks/results/env_speed.md"))
     args = p.parse_args()
+    suite = get_suite(args.suite)
     n = args.steps - args.steps % 10
+    n_rgb = max(n // 3 - (n // 3) % 10, 30)
     acts = _actions(n)
-    raw_state, raw_reset = _time_raw_steps(False, acts)
-    raw_rgb, _ = _time_raw_steps(True, acts[: max(n // 3, 30)])
-    our_state, our_reset, our_state_inner = _time_ours("state", None, acts)
-    our_rgb, _, _ = _time_ours("rgb+state", None, acts[: max(n // 3, 30)])
-    our_chunk, _, _ = _time_ours("rgb+state", 10, acts)
+    raw_s = _time_raw(suite.libero_name, args.task, acts)
+    slow = _time_env(suite.name, args.task, acts, fast=False, obs_mode="state", chunk=None)
+    fast = _time_env(suite.name, args.task, acts, fast=True, obs_mode="state", chunk=None, record=True)
+    phys = fast["physics_s"]
+    rgb = {f: _time_env(suite.name, args.task, acts[:n_rgb], fast=f, obs_mode="rgb+state", chunk=None) for f in (0, 1)}
+    chunk = {
+        f: _time_env(suite.name, args.task, _actions(n, 10), fast=f, obs_mode="rgb+state", chunk=10) for f in (0, 1)
+    }
     rows = [
-        ("state step (steps/s)", 1 / raw_state, 1 / our_state, "separate envs: trajectories differ"),
-        (
-            "state step wrapper overhead",
-            1 / our_state_inner,
-            1 / our_state,
-            f"{100 * (our_state / our_state_inner - 1):+.2f} % over raw step, same trajectory",
-        ),
-        ("rgb step (steps/s)", 1 / raw_rgb, 1 / our_rgb, "raw renders via observables, 2 x 128 px"),
-        ("rgb chunk L=10 (steps/s)", float("nan"), 1 / our_chunk, f"{our_rgb / our_chunk:.1f}x our per-step rgb"),
-        ("reset + init state (s)", raw_reset, our_reset, f"{raw_reset / our_reset:.1f}x faster (raw = hard reset)"),
+        ("state steps/s", 1 / raw_s, 1 / slow["step_s"], 1 / fast["step_s"]),
+        ("state step / physics", raw_s / phys, slow["step_s"] / phys, fast["step_s"] / phys),
+        ("rgb per-step steps/s", float("nan"), 1 / rgb[0]["step_s"], 1 / rgb[1]["step_s"]),
+        ("rgb chunk L=10 steps/s", float("nan"), 1 / chunk[0]["step_s"], 1 / chunk[1]["step_s"]),
+        ("reset (s)", float("nan"), slow["reset_s"], fast["reset_s"]),
     ]
-    import mujoco
-
-    gl = os.environ.get("MUJOCO_GL")
-    print(f"mujoco {mujoco.__version__}, numpy {np.__version__}, MUJOCO_GL={gl}, {SUITE} task {TASK}")
-    print(f"| {'measure':<28} | {'raw LIBERO':>10} | {'b2ff_gym':>10} | note")
-    print(f"|{'-' * 30}|{'-' * 12}|{'-' * 12}|------")
-    for name, raw, ours, note in rows:
-        print(f"| {name:<28} | {raw:>10.3f} | {ours:>10.3f} | {note}")
+    head = (
+        f"mujoco {mujoco.__version__}, numpy {np.__version__}, python {platform.python_version()}, "
+        f"{os.cpu_count()} CPUs, MUJOCO_GL={os.environ.get('MUJOCO_GL')}; {suite.name} task {args.task}, "
+        f"{n} control steps ({fast['n_substeps']} substeps each), physics = {phys * 1000:.2f} ms per control step"
+    )
+    lines = [
+        head,
+        "",
+        "| measure | raw LIBERO | B2FFLiberoEnv, LIBERO's step | B2FFLiberoEnv, fast step | fast / LIBERO's step |",
+        "|---|---|---|---|---|",
+    ]
+    for name, r, s, f in rows:
+        ratio = s / f if "reset" in name or "physics" in name else f / s
+        lines.append(f"| {name} | {r:.3f} | {s:.3f} | {f:.3f} | {ratio:.2f}x |")
+    lines.append(f"\nfast vs raw LIBERO (state): {raw_s / fast['step_s']:.2f}x")
+    print("\n".join(lines))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(
         json.dumps(
             {
                 "mujoco": mujoco.__version__,
+                "numpy": np.__version__,
                 "b2ff_gym": b2ff_gym.__version__,
-                "rows": [{"measure": r[0], "raw": r[1], "b2ff_gym": r[2], "note": r[3]} for r in rows],
+                "suite": suite.name,
+                "task": args.task,
+                "physics_s_per_step": phys,
+                "rows": [{"measure": r[0], "raw": r[1], "libero_step": r[2], "fast_step": r[3]} for r in rows],
             },
             indent=2,
         )
     )
-    print(f"wrote {args.out}")
+    stamp = datetime.datetime.now().strftime("%Y-%m-%d %H:%M")
+    cmd = " ".join(["python", *sys.argv])
+    with args.results.open("a") as f:
+        f.write(f"\n## {stamp}: `{cmd}`\n\n" + "\n".join(lines) + "\n")
+    print(f"wrote {args.out}, appended to {args.results}")
 
 
 if __name__ == "__main__":

@@ -79,5 +79,5 @@ def test_tree_diff_is_bitwise():
     assert tree_diff({"a": np.zeros(2)}, {"a": np.zeros(2)}) is None
     assert tree_diff({"a": np.zeros(2)}, {"a": -np.zeros(2)}) is not None  # -0.0: other bits
     assert tree_diff({"a": np.zeros(2)}, {"a": np.zeros(2, np.float32)}) is not None
-    assert tree_diff([1.0, 2.0], [1.0, 2.0 + 1e-16 * 2]) is not None
+    assert tree_diff([1.0, 2.0], [1.0, float(np.nextafter(2.0, 3.0))]) is not None  # one ulp
     assert tree_diff({"a": 1}, {"b": 1}) is not None
