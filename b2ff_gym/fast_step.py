@@ -6,35 +6,44 @@ forward plus the integration), and updates every observable. The physics proper 
 integration. :func:`install` replaces, on one env *instance*, only what can be shown to give the same
 bits, and leaves LIBERO's classes untouched (raw LIBERO stays available for comparison):
 
-* **No repeated position/velocity stages.** Within a substep, qpos, qvel, mocap and the model are not
-  written between the step's own forward (F1), the controller's forward (F2) and the forward inside
+* **No repeated position/velocity stages.** Within a substep, qpos, qvel, act, mocap and the model are
+  not written between the step's own forward (F1), the controller's forward (F2) and the forward inside
   ``mj_step`` (F3): the controller only reads kinematics, then writes ``ctrl``. MuJoCo's position and
   velocity stages (kinematics, collision, mass matrix, constraint rows, passive forces, position and
-  velocity sensors) are functions of exactly those inputs, so F2 and F3 recompute bits they already have.
-  F2 becomes ``mj_forwardSkip(mjSTAGE_VEL)`` and ``mj_step`` becomes ``mj_checkPos`` + ``mj_checkVel`` +
-  ``mj_step2`` (MuJoCo's documented ``mj_step1``/``mj_step2`` split; ``mj_step1`` is the part already
-  done). The acceleration stage (actuation, constraint solver, acceleration sensors) still runs in each
-  of F1, F2 and F3: its result depends on ``ctrl`` and on the solver's warm start, which each forward
-  rewrites, so skipping one would change the last bits. As a guard, qpos/qvel/act/mocap are compared
-  with their values at F1 before each skip (a few microseconds); any difference (or a check that
-  resets a bad state) falls back to the full call.
-* **Controller constants cached.** ``update()`` looked the eef site up by name twice and computed the
-  site Jacobian four times (two for the Jacobians, two inside the velocity helpers): the same
-  ``mj_jacSite`` is now called once for both halves, and ``torque_limits`` / ``action_dim`` /
-  ``action_limits`` (recomputed from the model on every substep) are read once per install: they
-  depend only on the model's actuator ranges, which never change within a built model.
-* **Observables updated lazily.** Every observable adds ``model_timestep`` to its timer on each
-  substep and samples once per period. When all enabled observables share one timer state (LIBERO's
-  do: same rate, no delay), the timer is advanced once per substep in Python and the real update loop
-  runs only on the substeps where one of them samples or wraps; before that, every timer is set to
-  the same sequentially accumulated float it would have had, and again at the end of the step, so
-  ``snapshot()`` sees exactly LIBERO's timers. A group that is not uniform uses LIBERO's loop.
+  velocity sensors) are functions of exactly those inputs, so F2 and F3 would recompute bits they
+  already have. F2 becomes ``mj_forwardSkip(mjSTAGE_VEL)`` and ``mj_step`` becomes ``mj_checkPos`` +
+  ``mj_checkVel`` + ``mj_step2`` (MuJoCo's ``mj_step1``/``mj_step2`` split; ``mj_step1`` is the part
+  already done). One exception makes this conditional: a forward writes its normalised quaternions back
+  into qpos, and normalising an already normalised quaternion can move its last bit (measured: a few
+  % of substeps), after which the full forward computes other kinematics. Each skip therefore first
+  checks, with MuJoCo's own ``mj_normalizeQuat`` on a copy, that the forward would leave qpos as it is,
+  and that qpos/qvel/act/mocap are byte for byte what the last full forward saw; otherwise the full call
+  runs (and becomes the reference for F3). The acceleration stage (actuation, constraint solver,
+  acceleration sensors) still runs in each of F1, F2 and F3: it depends on ``ctrl`` and on the solver's
+  warm start, which each forward rewrites, so dropping one would change the last bits.
+* **Lean controller.** ``Controller.update`` looked the eef site up by name twice and computed the site
+  Jacobian four times; now one ``mj_jacSite`` fills both halves (each half is computed independently of
+  the other) into reused buffers that are only read through copies. ``torque_limits`` /
+  ``action_limits`` / ``action_dim`` (recomputed from the model on every substep) are read once per
+  binding: they depend only on actuator ranges and controller limits, which a built model never
+  changes. On the substeps between policy steps, ``SingleArm.control`` and
+  ``OperationalSpaceController.run_controller`` (fixed impedance, no interpolators: LIBERO's
+  configuration; anything else keeps robosuite's methods) run as the same numpy operations on the same
+  operands in the same order, without the defensive copies and property lookups; policy steps (new goal,
+  history buffers) run robosuite's own ``control``.
+* **Observables updated lazily.** Every observable adds ``model_timestep`` to its timer on each substep
+  and samples once per period. When all enabled observables share one timer state (LIBERO's do: same
+  rate, no delay), the timer is advanced once per substep in Python and robosuite's update loop runs
+  only on the substeps where they sample or wrap; before that, and at the end of the step, every timer
+  is set to the float it would have reached by the same sequence of additions, so ``snapshot()`` sees
+  exactly LIBERO's timers. A group that is not uniform uses robosuite's loop on every substep.
 
-Exactness is claimed for the pinned physics (mujoco 2.3.7) and checked step by step against LIBERO's
-own step by ``tests/b2ff_gym/test_fast_step.py`` (CI sample) and ``benchmarks/fast_step_identity.py``
-(at scale). Anything that writes the sim between steps (restore, ``render_state``, injections, task
-switches) needs no invalidation: no cache outlives a call of ``step``, apart from the per-model
-constants above, and a new task builds a new env (and a new install).
+Nothing is cached across calls of ``step`` except the per-model constants, and those are bound to the
+controller and sim objects they were read from: robosuite builds a new controller on every reset (and a
+new sim on a hard reset), and every step re-binds when the objects changed. So restore, ``render_state``,
+injections and task switches need no invalidation. Exactness is claimed for the pinned physics (mujoco
+2.3.7) and checked step by step against LIBERO's own step by ``tests/b2ff_gym/test_fast_step.py`` (a CI
+sample) and ``benchmarks/fast_step_identity.py`` (at scale); README "Physics" says what holds on 3.x.
 """
 
 from __future__ import annotations
@@ -47,7 +56,6 @@ from robosuite.controllers.osc import OperationalSpaceController
 from robosuite.utils.control_utils import nullspace_torques, opspace_matrices, orientation_error
 
 _SKIP_POS_VEL = int(mujoco.mjtStage.mjSTAGE_VEL)
-_BAD_STATE_WARNINGS = (int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL))
 _SPLIT_INTEGRATORS = (int(mujoco.mjtIntegrator.mjINT_EULER), int(mujoco.mjtIntegrator.mjINT_IMPLICIT))
 
 
@@ -113,6 +121,8 @@ class FastStep:
             self.stats["skipped_forwards"] += 1
         else:
             mujoco.mj_forward(self.model, self.data)
+            if self._in_substep:  # the stages mj_step would recompute are now this forward's
+                self._f1 = self._inputs()
 
     def sim_step(self, with_udd: bool = True) -> None:
         """``sim.step()``: ``mj_step`` = checkPos, checkVel, forward, checkAcc, integrate; with the
@@ -122,10 +132,9 @@ class FastStep:
             self.stats["fallbacks"] += 1
             mujoco.mj_step(m, d)
             return
-        warned = [d.warning[w].number for w in _BAD_STATE_WARNINGS]
         mujoco.mj_checkPos(m, d)
         mujoco.mj_checkVel(m, d)
-        if [d.warning[w].number for w in _BAD_STATE_WARNINGS] != warned:
+        if self._inputs() != self._f1:
             # The checks reset a diverged state: recompute everything from it, as mj_step's own forward
             # would (its checks now pass, so calling mj_step repeats nothing).
             self.stats["fallbacks"] += 1
@@ -299,36 +308,31 @@ def _controller_update(c: Any):
     model, data = sim.model._model, sim.data._data
     sid = sim.model.site_name2id(c.eef_name)
     nv = model.nv
-    qpos_index, qvel_index = c.qpos_index, c.qvel_index
+    # Index lists: fancy indexing copies, as robosuite's np.array(...[index]) does.
+    qpos_index, qvel_index = list(c.qpos_index), list(c.qvel_index)
+    # Scratch buffers, fully overwritten by mj_jacSite / mj_fullM and only read through copies.
+    jacp, jacr = np.zeros((3, nv)), np.zeros((3, nv))
+    full_m = np.zeros((nv, nv))
 
     def update(force: bool = False) -> None:
         if c.new_update or force:
             sim.forward()
             c.ee_pos = np.array(data.site_xpos[sid])
             c.ee_ori_mat = np.array(data.site_xmat[sid].reshape([3, 3]))
-            jacp = np.zeros((3, nv))
-            jacr = np.zeros((3, nv))
             mujoco.mj_jacSite(model, data, jacp, jacr, sid)
             qvel = data.qvel
             c.ee_pos_vel = np.dot(jacp, qvel)
             c.ee_ori_vel = np.dot(jacr, qvel)
-            c.joint_pos = qpos_index_take(data.qpos, qpos_index)
-            c.joint_vel = qpos_index_take(qvel, qvel_index)
+            c.joint_pos = data.qpos[qpos_index]
+            c.joint_vel = qvel[qvel_index]
             c.J_pos = jacp[:, qvel_index]
             c.J_ori = jacr[:, qvel_index]
-            c.J_full = np.vstack([c.J_pos, c.J_ori])
-            mass_matrix = np.ndarray(shape=(nv, nv), dtype=np.float64, order="C")
-            mujoco.mj_fullM(model, mass_matrix, data.qM)
-            c.mass_matrix = mass_matrix[qvel_index, :][:, qvel_index]
+            c.J_full = np.concatenate([c.J_pos, c.J_ori])  # = np.vstack of two 2-D arrays
+            mujoco.mj_fullM(model, full_m, data.qM)
+            c.mass_matrix = full_m[qvel_index, :][:, qvel_index]
             c.new_update = False
 
     return update
-
-
-def qpos_index_take(values: np.ndarray, index: Any) -> np.ndarray:
-    """``np.array(values[index])``: a copy of the indexed entries (fancy indexing already copies)."""
-    out = values[index]
-    return out if isinstance(index, (list, np.ndarray)) else np.array(out)
 
 
 def _osc_torques(c: Any) -> np.ndarray:
