@@ -170,11 +170,25 @@ def _done_shards(out: Path, suite: str) -> dict[tuple[int, int, int], dict[str, 
     return res
 
 
-def _collect_job(job: dict[str, Any]) -> list[dict[str, Any]]:
+_WORKER_ENV: dict[str, Any] = {}  # one env per worker process, kept while its jobs stay on one task
+
+
+def _worker_env(suite: str, task: int) -> Any:
+    """The worker's env for (suite, task): built once and reused by the next job of the same task (a
+    model build costs 2-5 s; a reset restores the same post-build snapshot, so episodes are unchanged)."""
     from b2ff_gym.env import B2FFLiberoEnv
 
+    key = (suite, task)
+    if _WORKER_ENV.get("key") != key:
+        if _WORKER_ENV.get("env") is not None:
+            _WORKER_ENV["env"].close()
+        _WORKER_ENV.update(key=key, env=B2FFLiberoEnv(suite, obs_mode="state", task_id=task))
+    return _WORKER_ENV["env"]
+
+
+def _collect_job(job: dict[str, Any]) -> list[dict[str, Any]]:
     suite, task, out = job["suite"], job["task_id"], Path(job["out"])
-    env = B2FFLiberoEnv(suite, obs_mode="state", task_id=task)
+    env = _worker_env(suite, task)
     d = shard_dir(out, suite)
     d.mkdir(parents=True, exist_ok=True)
     summaries = []
@@ -211,7 +225,6 @@ def _collect_job(job: dict[str, Any]) -> list[dict[str, Any]]:
         tmp.write_text(json.dumps(summary))
         os.replace(tmp, d / f"{key}.json")
         summaries.append(summary)
-    env.close()
     return summaries
 
 
@@ -261,6 +274,7 @@ def collect_demos(cfg: CollectConfig) -> list[Path]:
         for t in tasks:
             task_meta(suite, t)  # validates
         t_start = time.perf_counter()
+        pool = mp.get_context("spawn").Pool(max(1, cfg.workers))  # one pool for every round: spawned once
         while True:  # one round per pass; stops when every task has n_demos or used its passes
             done = _done_shards(cfg.out, suite)
             standard = cfg.placements == "init-states"
@@ -273,7 +287,8 @@ def collect_demos(cfg: CollectConfig) -> list[Path]:
             jobs = []
             for t in tasks:
                 todo = _plan_attempts(cfg, suite, t, done)
-                # chunks of <= 10 attempts (one env build each): results land often, every worker has work
+                # chunks of <= 10 attempts: results land often, every worker has work (a worker keeps its env
+                # while its jobs stay on one task)
                 size = min(10, max(1, -(-len(todo) // max(1, cfg.workers))))
                 for k in range(0, len(todo), size):
                     jobs.append(
@@ -290,13 +305,18 @@ def collect_demos(cfg: CollectConfig) -> list[Path]:
                 break
             bar = tqdm(total=total, desc=f"collect {suite}", unit="ep")
             ok = fail = 0
-            with mp.get_context("spawn").Pool(max(1, cfg.workers)) as pool:
+            try:
                 for summaries in pool.imap_unordered(_collect_job, jobs):
                     ok += sum(x["success"] for x in summaries)
                     fail += sum(not x["success"] for x in summaries)
                     bar.update(len(summaries))
                     bar.set_postfix(ok=ok, failed=fail)
+            except BaseException:
+                pool.terminate()
+                raise
             bar.close()
+        pool.close()
+        pool.join()
         path = build_suite_file(cfg, suite, tasks)
         print(f"{path}: built in {time.perf_counter() - t_start:.1f} s")
         written.append(path)

@@ -86,6 +86,7 @@ class Lockstep:
         self.ref = B2FFLiberoEnv(suite, fast_step=False, **env_kwargs)
         self.fast = B2FFLiberoEnv(suite, fast_step=True, **env_kwargs)
         self.compared = 0  # comparisons made (steps + resets + restores)
+        self.done, self.last_info = False, {}
 
     def close(self) -> None:
         self.ref.close()
@@ -105,9 +106,9 @@ class Lockstep:
         return a.astype(np.float32)
 
     def _play(self, rng: np.random.Generator, steps: int, experts: tuple | None) -> int:
-        done, n = False, 0
+        n = 0
         for _ in range(steps):
-            if done:
+            if self.done:
                 break
             if experts is not None:
                 a_ref, a_fast = experts[0].act(), experts[1].act()
@@ -117,7 +118,7 @@ class Lockstep:
                 a_ref = a_fast = self._actions(rng)
             out_ref, out_fast = self.ref.step(a_ref), self.fast.step(a_fast)
             self._check(f"step {n}", out_ref, out_fast)
-            done = out_ref[2] or out_ref[3]
+            self.done = out_ref[2] or out_ref[3]
             self.last_info = out_ref[4]
             n += 1
         return n
@@ -132,17 +133,20 @@ class Lockstep:
             raise ValueError("the scripted expert gives single actions: use envs without action_chunk")
         out_ref = self.ref.reset(seed=ep.seed, options=ep.options)
         self._check("reset", out_ref, self.fast.reset(seed=ep.seed, options=ep.options))
-        self.last_info = out_ref[1]
+        self.last_info, self.done = out_ref[1], False
         experts = (ScriptedExpert(self.ref), ScriptedExpert(self.fast)) if ep.actions == "expert" else None
         rng = np.random.default_rng(ep.seed)
+        branched = False
         if ep.branch_at is None:
             n = self._play(rng, ep.steps, experts)
         else:
             n = self._play(rng, ep.branch_at, experts)
-            snaps = self.ref.snapshot(), self.fast.snapshot()
-            n += self._play(rng, ep.steps - ep.branch_at, experts)
-            self._check("restore", self.ref.restore(snaps[0]), self.fast.restore(snaps[1]))
-            # the branch: other (random) actions from the restored state
-            n += self._play(np.random.default_rng(ep.seed + 1), ep.steps - ep.branch_at, None)
+            if not self.done:  # an episode over before branch_at has nothing to branch from
+                snaps = self.ref.snapshot(), self.fast.snapshot()
+                n += self._play(rng, ep.steps - ep.branch_at, experts)
+                self._check("restore", self.ref.restore(snaps[0]), self.fast.restore(snaps[1]))
+                self.done, branched = False, True
+                # the branch: other (random) actions from the restored state
+                n += self._play(np.random.default_rng(ep.seed + 1), ep.steps - ep.branch_at, None)
         info = self.last_info
-        return {"steps": n, "success": bool(info["is_success"]), "failure": info.get("failure")}
+        return {"steps": n, "branched": branched, "success": bool(info["is_success"]), "failure": info.get("failure")}

@@ -51,7 +51,7 @@ def main(args: Args) -> None:
     res["collect_steps_per_s"] = steps / wall
     # raw LIBERO: reset to the same init state, replay the executed actions, nothing else
     info = _libero.task_info(get_suite(args.suite).libero_name, args.task_id)
-    raw = _libero.make_raw_env(info["bddl_file"], render=False)
+    raw = _libero.make_raw_env(info["bddl_file"], render=False, fast_step=False)  # LIBERO's own step
     raw.seed(0)
     raw.reset()
     inits = _libero.init_states(get_suite(args.suite).libero_name, args.task_id)

@@ -93,8 +93,11 @@ def main() -> None:
         for ls in envs.values():
             ls.close()
     rows = [r for r in done.values() if r["suite"] in args.suites]
-    lines = ["| suite | episodes | identical | comparisons | expert / random / rgb | injected failures (types) |"]
-    lines.append("|---|---|---|---|---|---|")
+    lines = [
+        "| suite | episodes | identical | comparisons | expert / random / rgb | restore branches "
+        "| injected failures (types) |"
+    ]
+    lines.append("|---|---|---|---|---|---|---|")
     for suite in args.suites:
         rs = [r for r in rows if r["suite"] == suite]
         inj = [r["failure"]["type"] for r in rs if (r.get("failure") or {}).get("injected")]
@@ -106,7 +109,8 @@ def main() -> None:
         types = ", ".join(f"{t} {inj.count(t)}" for t in sorted(set(inj)))
         lines.append(
             f"| {suite} | {len(rs)} | {sum(r['identical'] for r in rs)} | {sum(r['compared'] for r in rs)} "
-            f"| {kinds[0]} / {kinds[1]} / {kinds[2]} | {len(inj)} ({types}) |"
+            f"| {kinds[0]} / {kinds[1]} / {kinds[2]} | {sum(bool(r.get('branched')) for r in rs)} "
+            f"| {len(inj)} ({types}) |"
         )
     bad = [r for r in rows if not r["identical"]]
     lines.append(f"\n{len(rows) - len(bad)} of {len(rows)} episodes bitwise identical (mujoco {mujoco.__version__}).")
