@@ -313,6 +313,15 @@ def _controller_update(c: Any):
     # Scratch buffers, fully overwritten by mj_jacSite / mj_fullM and only read through copies.
     jacp, jacr = np.zeros((3, nv)), np.zeros((3, nv))
     full_m = np.zeros((nv, nv))
+    # mujoco < 3.2: mj_fullM(m, dst, qM); later: mj_fullM(m, d, dst) (LIBERO-PRO patches robosuite so)
+    if hasattr(data, "qM"):
+
+        def full_inertia() -> None:
+            mujoco.mj_fullM(model, full_m, data.qM)
+    else:
+
+        def full_inertia() -> None:
+            mujoco.mj_fullM(model, data, full_m)
 
     def update(force: bool = False) -> None:
         if c.new_update or force:
@@ -328,7 +337,7 @@ def _controller_update(c: Any):
             c.J_pos = jacp[:, qvel_index]
             c.J_ori = jacr[:, qvel_index]
             c.J_full = np.concatenate([c.J_pos, c.J_ori])  # = np.vstack of two 2-D arrays
-            mujoco.mj_fullM(model, full_m, data.qM)
+            full_inertia()
             c.mass_matrix = full_m[qvel_index, :][:, qvel_index]
             c.new_update = False
 
