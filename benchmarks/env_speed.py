@@ -104,6 +104,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=300, help="control steps per state-mode row (rgb rows use a third)")
     p.add_argument("--suite", default="Goal")
     p.add_argument("--task", type=int, default=1)
+    p.add_argument("--repeats", type=int, default=3, help="interleaved rounds of the state rows (median)")
     p.add_argument("--out", type=Path, default=Path("runs/bench/env_speed.json"))
     p.add_argument("--results", type=Path, default=Path("benchmarks/results/env_speed.md"))
     args = p.parse_args()
@@ -111,9 +112,18 @@ def main() -> None:
     n = args.steps - args.steps % 10
     n_rgb = max(n // 3 - (n // 3) % 10, 30)
     acts = _actions(n)
-    raw_s = _time_raw(suite.libero_name, args.task, acts)
-    slow = _time_env(suite.name, args.task, acts, fast=False, obs_mode="state", chunk=None)
-    fast = _time_env(suite.name, args.task, acts, fast=True, obs_mode="state", chunk=None, record=True)
+    # state rows: --repeats rounds, interleaved (raw, LIBERO's step, fast), the median of each (a shared
+    # machine's load drifts between rows)
+    runs: dict[str, list] = {"raw": [], "slow": [], "fast": []}
+    for _ in range(args.repeats):
+        runs["raw"].append(_time_raw(suite.libero_name, args.task, acts))
+        runs["slow"].append(_time_env(suite.name, args.task, acts, fast=False, obs_mode="state", chunk=None))
+        fast_run = _time_env(suite.name, args.task, acts, fast=True, obs_mode="state", chunk=None, record=True)
+        runs["fast"].append(fast_run)
+    raw_s = float(np.median(runs["raw"]))
+    slow = {k: float(np.median([r[k] for r in runs["slow"]])) for k in ("step_s", "reset_s")}
+    fast = {k: float(np.median([r[k] for r in runs["fast"]])) for k in ("step_s", "reset_s", "physics_s")}
+    fast["n_substeps"] = runs["fast"][0]["n_substeps"]
     phys = fast["physics_s"]
     rgb = {f: _time_env(suite.name, args.task, acts[:n_rgb], fast=f, obs_mode="rgb+state", chunk=None) for f in (0, 1)}
     chunk = {
@@ -129,7 +139,8 @@ def main() -> None:
     head = (
         f"mujoco {mujoco.__version__}, numpy {np.__version__}, python {platform.python_version()}, "
         f"{os.cpu_count()} CPUs, MUJOCO_GL={os.environ.get('MUJOCO_GL')}; {suite.name} task {args.task}, "
-        f"{n} control steps ({fast['n_substeps']} substeps each), physics = {phys * 1000:.2f} ms per control step"
+        f"{n} control steps ({fast['n_substeps']} substeps each), median of {args.repeats} rounds, "
+        f"physics = {phys * 1000:.2f} ms per control step"
     )
     lines = [
         head,
