@@ -68,6 +68,7 @@ class FastStep:
         self.stats = {"substeps": 0, "skipped_forwards": 0, "split_steps": 0, "fallbacks": 0, "observable_loops": 0}
         self._in_substep = False
         self._f1: tuple[bytes, bytes] | None = None
+        self._f1_stable = False  # the reference qpos is known to survive MuJoCo's re-normalisation
         self._orig_env_step = env.step
         self._orig_update_observables = env._update_observables
         self.sim: Any = None
@@ -86,16 +87,8 @@ class FastStep:
             self.sim.forward = self.forward
             self.sim.step = self.sim_step
         for robot in env.robots:
-            b = robot.__dict__.get("_b2ff_binding")
-            if b is None or b.controller is not robot.controller or b.sim is not robot.sim:
+            if _RobotBinding.current(robot) is None:
                 _RobotBinding(robot)
-
-    def _bound(self) -> bool:
-        env = self.env
-        return env.sim is self.sim and all(
-            (b := r.__dict__.get("_b2ff_binding")) is not None and b.controller is r.controller and b.sim is r.sim
-            for r in env.robots
-        )
 
     # ------------------------------------------------------------------ MuJoCo calls
     def _inputs(self) -> tuple[bytes, bytes]:
@@ -103,16 +96,21 @@ class FastStep:
         d = self.data
         return d.qpos.tobytes(), d.qvel.tobytes() + d.act.tobytes() + d.mocap_pos.tobytes() + d.mocap_quat.tobytes()
 
+    def _set_reference(self) -> None:
+        """The state a full forward just computed the position/velocity stages for."""
+        self._f1, self._f1_stable = self._inputs(), False
+
     def _unchanged(self) -> bool:
         """True when a forward now would see bitwise the inputs F1 saw: qpos/qvel/act/mocap as F1 left
         them, and quaternions that MuJoCo's forward would not re-normalise (it writes the normalised
         quaternions back into qpos, and normalising an already normalised one can move its last bit)."""
-        d, f1 = self.data, self._f1
-        if f1 is None:
+        if self._f1 is None or self._inputs() != self._f1:
             return False
-        q = d.qpos.copy()
-        mujoco.mj_normalizeQuat(self.model, q)
-        return (q.tobytes() == f1[0]) and (self._inputs() == f1)
+        if not self._f1_stable:  # qpos is the reference's: its normalisation needs checking once
+            q = self.data.qpos.copy()
+            mujoco.mj_normalizeQuat(self.model, q)
+            self._f1_stable = q.tobytes() == self._f1[0]
+        return self._f1_stable
 
     def forward(self) -> None:
         """``sim.forward()``: F2 of a substep skips the position/velocity stages F1 computed."""
@@ -122,7 +120,7 @@ class FastStep:
         else:
             mujoco.mj_forward(self.model, self.data)
             if self._in_substep:  # the stages mj_step would recompute are now this forward's
-                self._f1 = self._inputs()
+                self._set_reference()
 
     def sim_step(self, with_udd: bool = True) -> None:
         """``sim.step()``: ``mj_step`` = checkPos, checkVel, forward, checkAcc, integrate; with the
@@ -153,14 +151,13 @@ class FastStep:
             action = np.concatenate((np.array(action)[:3], np.array(action)[-1:]), axis=-1)
         if env.done:
             raise ValueError("executing action in terminated episode")
-        if not self._bound():
-            self._bind()
+        self._bind()
         env.timestep += 1
         obs_group = _ObservableGroup.of(env)
         policy_step = True
         for _ in range(self.n_substeps):
             mujoco.mj_forward(self.model, self.data)  # F1 = sim.forward()
-            self._f1 = self._inputs()
+            self._set_reference()
             self._in_substep = True
             try:
                 env._pre_action(action, policy_step)  # controller: F2 via self.forward
@@ -186,19 +183,6 @@ class FastStep:
         obs = env._get_observations()
         done = env._check_success()  # BDDLBaseDomain.step
         return obs, reward, done, info
-
-    def uninstall(self) -> None:
-        """Put LIBERO's own step back on this env (for comparisons: raw LIBERO in the same process)."""
-        env = self.env
-        env.step = self._orig_env_step
-        for name in ("forward", "step"):
-            self.sim.__dict__.pop(name, None)
-        for robot in env.robots:
-            b = robot.__dict__.pop("_b2ff_binding", None)
-            robot.__dict__.pop("control", None)
-            if b is not None:
-                b.controller.__dict__.pop("update", None)
-        env.__dict__.pop("_b2ff_fast_step", None)
 
 
 class _ObservableGroup:
@@ -262,10 +246,8 @@ def _fast_robot_class(cls: type) -> type:
             orig = getattr(cls, name)
 
             def get(self: Any) -> Any:
-                b = self.__dict__.get("_b2ff_binding")
-                if b is None or b.controller is not self.controller or b.sim is not self.sim:
-                    return orig.fget(self)
-                return b.constants[name]
+                b = _RobotBinding.current(self)
+                return orig.fget(self) if b is None else b.constants[name]
 
             return property(get)
 
@@ -299,6 +281,12 @@ class _RobotBinding:
         if lean:
             robot.control = _robot_control(robot, robot.control, self.constants["torque_limits"])
         robot._b2ff_binding = self
+
+    @staticmethod
+    def current(robot: Any) -> _RobotBinding | None:
+        """The robot's binding if it still refers to the robot's controller and sim, else None."""
+        b = robot.__dict__.get("_b2ff_binding")
+        return b if b is not None and b.controller is robot.controller and b.sim is robot.sim else None
 
 
 def _controller_update(c: Any):
@@ -378,7 +366,7 @@ def _robot_control(robot: Any, original: Any, torque_limits: tuple[np.ndarray, n
 
     def control(action: Any, policy_step: bool = False) -> None:
         if policy_step or robot.controller is not c:
-            return original(action, policy_step=True)
+            return original(action, policy_step=policy_step)
         assert len(action) == adim, f"environment got invalid action dimension -- expected {adim}, got {len(action)}"
         robot.torques = np.clip(_osc_torques(c), low, high)
         ctrl[grip_idx] = bias + weight * gripper.format_action(action[cdim:])
