@@ -52,14 +52,27 @@ def init_states(libero_name: str, task_id: int) -> np.ndarray:
     return states
 
 
+def fast_step_default() -> bool:
+    """``B2FF_FAST_STEP=0`` in the environment turns the fast step off wherever the caller does not choose."""
+    value = os.environ.get("B2FF_FAST_STEP", "1").strip().lower()
+    if value not in ("0", "1", "false", "true", "off", "on"):
+        raise ValueError(f"B2FF_FAST_STEP={value!r} is not one of 0, 1 (false/true, off/on)")
+    return value in ("1", "true", "on")
+
+
 def make_raw_env(
-    bddl_file: str, *, render: bool, camera_height: int = 128, camera_width: int = 128, fast_step: bool = True
+    bddl_file: str,
+    *,
+    render: bool,
+    camera_height: int = 128,
+    camera_width: int = 128,
+    fast_step: bool | None = None,
 ) -> Any:
     """LIBERO's ControlEnv with no camera observables (we render ourselves, only when asked).
 
     ``render=False`` creates no renderer at all. ``hard_reset=False`` keeps the model between resets
     (2-3 s -> 0.03 s). ``fast_step`` installs :mod:`b2ff_gym.fast_step` (bitwise LIBERO's step, faster);
-    ``False`` keeps LIBERO's own step.
+    ``False`` keeps LIBERO's own step; ``None``: :func:`fast_step_default`.
     """
     from libero.libero.envs.env_wrapper import ControlEnv
 
@@ -74,6 +87,8 @@ def make_raw_env(
         horizon=_RAW_HORIZON,
         ignore_done=True,
     )
+    if fast_step is None:
+        fast_step = fast_step_default()
     if fast_step:
         from b2ff_gym import fast_step as _fast_step
 

@@ -264,6 +264,35 @@ def _plan_attempts(
     return []
 
 
+def _round_jobs(cfg: CollectConfig, suite: str, tasks: list[int]) -> list[dict[str, Any]]:
+    """The next round's jobs (chunks of attempts of one task), planned from the finished attempts;
+    empty when every task has ``n_demos`` or used its passes."""
+    done = _done_shards(cfg.out, suite)
+    standard = cfg.placements == "init-states"
+    if any((v.get("placement_seed") is None) != standard for v in done.values()):
+        raise ValueError(
+            f"{shard_dir(cfg.out, suite)} holds demos of the other placement mode than {cfg.placements!r}: "
+            "collect into another --out"
+        )
+    jobs = []
+    for t in tasks:
+        todo = _plan_attempts(cfg, suite, t, done)
+        # chunks of <= 10 attempts: results land often, every worker has work (a worker keeps its env
+        # while its jobs stay on one task)
+        size = min(10, max(1, -(-len(todo) // max(1, cfg.workers))))
+        for k in range(0, len(todo), size):
+            jobs.append(
+                {
+                    "suite": suite,
+                    "task_id": t,
+                    "out": str(cfg.out),
+                    "attempts": todo[k : k + size],
+                    "placements": cfg.placements,
+                }
+            )
+    return jobs
+
+
 def collect_demos(cfg: CollectConfig) -> list[Path]:
     """Collect (resumably, in parallel) and build ``<out>/<suite>.hdf5`` per suite."""
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -274,49 +303,21 @@ def collect_demos(cfg: CollectConfig) -> list[Path]:
         for t in tasks:
             task_meta(suite, t)  # validates
         t_start = time.perf_counter()
-        pool = mp.get_context("spawn").Pool(max(1, cfg.workers))  # one pool for every round: spawned once
-        while True:  # one round per pass; stops when every task has n_demos or used its passes
-            done = _done_shards(cfg.out, suite)
-            standard = cfg.placements == "init-states"
-            other = [k for k, v in done.items() if (v.get("placement_seed") is None) != standard]
-            if other:
-                raise ValueError(
-                    f"{shard_dir(cfg.out, suite)} holds demos of the other placement mode than {cfg.placements!r}: "
-                    "collect into another --out"
-                )
-            jobs = []
-            for t in tasks:
-                todo = _plan_attempts(cfg, suite, t, done)
-                # chunks of <= 10 attempts: results land often, every worker has work (a worker keeps its env
-                # while its jobs stay on one task)
-                size = min(10, max(1, -(-len(todo) // max(1, cfg.workers))))
-                for k in range(0, len(todo), size):
-                    jobs.append(
-                        {
-                            "suite": suite,
-                            "task_id": t,
-                            "out": str(cfg.out),
-                            "attempts": todo[k : k + size],
-                            "placements": cfg.placements,
-                        }
-                    )
-            total = sum(len(j["attempts"]) for j in jobs)
-            if total == 0:
-                break
-            bar = tqdm(total=total, desc=f"collect {suite}", unit="ep")
-            ok = fail = 0
-            try:
+        pool = None  # spawned on the first round with work, then kept for every later round
+        try:
+            while jobs := _round_jobs(cfg, suite, tasks):  # one round per pass, until no task needs more
+                pool = pool or mp.get_context("spawn").Pool(max(1, cfg.workers))
+                bar = tqdm(total=sum(len(j["attempts"]) for j in jobs), desc=f"collect {suite}", unit="ep")
+                ok = fail = 0
                 for summaries in pool.imap_unordered(_collect_job, jobs):
                     ok += sum(x["success"] for x in summaries)
                     fail += sum(not x["success"] for x in summaries)
                     bar.update(len(summaries))
                     bar.set_postfix(ok=ok, failed=fail)
-            except BaseException:
-                pool.terminate()
-                raise
-            bar.close()
-        pool.close()
-        pool.join()
+                bar.close()
+        finally:
+            if pool is not None:
+                pool.terminate()  # as the Pool context manager does on exit
         path = build_suite_file(cfg, suite, tasks)
         print(f"{path}: built in {time.perf_counter() - t_start:.1f} s")
         written.append(path)

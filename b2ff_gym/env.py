@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import copy
 import math
-import os
 from typing import Any
 
 import gymnasium as gym
@@ -110,7 +109,7 @@ class B2FFLiberoEnv(gym.Env):
         self.failure_bins = failure_bins
         self.failure_step_range = tuple(failure_step_range or self.suite.failure_step_range)
         self._needs_renderer = obs_mode != "state" or render_mode is not None
-        self.fast_step = fast_step_default() if fast_step is None else bool(fast_step)
+        self.fast_step = _libero.fast_step_default() if fast_step is None else bool(fast_step)
 
         # Observation layout: object slots then articulation joints, padded to the suite maximum
         # unless the task is fixed (see README "Observations").
@@ -682,14 +681,6 @@ class B2FFLiberoEnv(gym.Env):
             if n != obj and np.linalg.norm(objs_after[n][:2] - objs_before[n][:2]) > OTHER_OBJECT_TOL:
                 return None, f"moved {n} too"
         return applied, ""
-
-
-def fast_step_default() -> bool:
-    """``B2FF_FAST_STEP=0`` in the environment turns the fast step off for envs that do not choose."""
-    value = os.environ.get("B2FF_FAST_STEP", "1").strip().lower()
-    if value not in ("0", "1", "false", "true", "off", "on"):
-        raise ValueError(f"B2FF_FAST_STEP={value!r} is not one of 0, 1 (false/true, off/on)")
-    return value in ("1", "true", "on")
 
 
 def _goal_objects(meta: dict[str, Any]) -> list[tuple[list[str], str]]:
