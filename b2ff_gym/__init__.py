@@ -13,6 +13,10 @@ import os
 # Headless rendering unless the user chose a backend; set before anything imports mujoco.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from b2ff_gym._llvm import load_triton_first  # noqa: E402
+
+load_triton_first()  # before mujoco loads Mesa's LLVM (see _llvm.py)
+
 from gymnasium.envs.registration import register, registry  # noqa: E402
 
 from b2ff_gym.failures import FAILURE_BINS, FAILURE_TYPES  # noqa: E402
@@ -29,6 +33,9 @@ def env_id(suite: str, inject: bool) -> str:
 
 # The one registration place: every suite, with and without injection. The episode limit is the
 # env's own `horizon` (sim steps, chunk-aware), so the spec carries no call-counting TimeLimit.
+# Gymnasium's passive env checker is off: after a reset that raises (a bad option) it keeps no data and
+# a later step dies with a TypeError of its own; the env validates its own inputs, and the tests run
+# Gymnasium's full checker (`check_env`) on it.
 ENV_IDS: list[str] = []
 for _suite in SUITES.values():
     for _inject in (False, True):
@@ -39,4 +46,5 @@ for _suite in SUITES.values():
                 id=_id,
                 entry_point="b2ff_gym.env:B2FFLiberoEnv",
                 kwargs={"suite": _suite.name, "inject": _inject, "horizon": _suite.max_episode_steps},
+                disable_env_checker=True,
             )

@@ -13,7 +13,7 @@ from __future__ import annotations
 import copy
 import numbers
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import mujoco
 import numpy as np
@@ -38,6 +38,34 @@ class SimSnapshot:
     # LIBERO places fixtures (stove, cabinet...) by writing model.body_pos / body_quat at reset
     body_pos: np.ndarray | None = None
     body_quat: np.ndarray | None = None
+
+
+@runtime_checkable
+class Snapshotable(Protocol):
+    """An env whose episode can be saved and resumed exactly: ``restore(snapshot())`` followed by the
+    same actions gives bitwise the same future (``B2FFLiberoEnv``; the tests' fake env). The harness
+    needs it for shared-prefix branching and the candidate oracle."""
+
+    def snapshot(self) -> Any: ...
+
+    def restore(self, snap: Any) -> tuple[Any, dict[str, Any]]:
+        """Back to ``snap``; returns the (obs, info) of the moment it was taken."""
+        ...
+
+
+def find_snapshotable(env: Any) -> Snapshotable:
+    """``env`` itself or the first env under its Gymnasium wrappers (``.env`` chain) that is
+    ``Snapshotable``: ``gym.make`` wraps the env in OrderEnforcing and friends, which do not forward
+    ``snapshot``. Wrappers above it keep their own state (a restore does not rewind them)."""
+    e = env
+    while e is not None:
+        if isinstance(e, Snapshotable):
+            return e
+        e = getattr(e, "env", None)
+    raise TypeError(
+        f"{type(env).__name__} (and the envs it wraps) has no snapshot()/restore(): shared-prefix branching "
+        "and the candidate oracle need a Snapshotable env (b2ff_gym.snapshot.Snapshotable)"
+    )
 
 
 def _is_plain(value: Any) -> bool:

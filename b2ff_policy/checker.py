@@ -23,6 +23,43 @@ class PolicyCheckError(AssertionError):
     """A foresight policy violates the protocol; the message says which method and how."""
 
 
+MEMBERS = ("chunk_length", "feature_dim", "reset", "predict", "act", "imagine", "milestone_from_obs", "encode")
+
+
+def missing_members(policy: Any) -> list[str]:
+    """The ``ForesightPolicy`` members ``policy`` lacks."""
+    return [m for m in MEMBERS if not hasattr(policy, m)]
+
+
+def _positive_int(name: str, v: Any) -> int:
+    """A positive integer of any integer type (``np.int64`` included); a clear error otherwise."""
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+        raise PolicyCheckError(f"{name} must be a positive int, got {v!r} of type {type(v).__name__}")
+    if v <= 0:
+        raise PolicyCheckError(f"{name} must be positive, got {v}")
+    return int(v)
+
+
+def _same_obs(a: Any, b: Any) -> bool:
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same_obs(a[k], b[k]) for k in a)
+    try:
+        return bool(np.array_equal(np.asarray(a), np.asarray(b)))
+    except (TypeError, ValueError):
+        return a is b
+
+
+def _float_leaves(p: Any, where: str = "payload") -> list[tuple[str, np.ndarray]]:
+    """The numeric arrays of a payload (an array, or a dict of arrays), with their names."""
+    if isinstance(p, dict):
+        return [leaf for k, v in p.items() for leaf in _float_leaves(v, f"{where}[{k!r}]")]
+    return [(where, np.asarray(p))]
+
+
+def _show(leaves: list[tuple[str, Any, tuple[int, ...]]]) -> str:
+    return ", ".join(f"{w} {d}{list(shape)}" for w, d, shape in leaves)
+
+
 def _chunk_ok(name: str, a: Any, length: int) -> np.ndarray:
     if not isinstance(a, np.ndarray):
         raise PolicyCheckError(f"{name} must return a numpy array, got {type(a).__name__}")
@@ -40,16 +77,15 @@ def _chunk_ok(name: str, a: Any, length: int) -> np.ndarray:
 def _milestone_ok(name: str, m: Any, like: Milestone | None = None) -> Milestone:
     if not isinstance(m, Milestone):
         raise PolicyCheckError(f"{name} must return a b2ff_policy.protocol.Milestone, got {type(m).__name__}")
-    p = np.asarray(m.payload)
-    if p.dtype.kind in "fc" and not np.all(np.isfinite(p)):
-        raise PolicyCheckError(f"{name} returned a milestone with non-finite payload")
+    leaves = _float_leaves(m.payload)
+    for where, p in leaves:
+        if p.dtype.kind in "fc" and not np.all(np.isfinite(p)):
+            raise PolicyCheckError(f"{name} returned a milestone with non-finite {where}")
     if like is not None:
-        q = np.asarray(like.payload)
-        if p.shape != q.shape or p.dtype != q.dtype:
-            raise PolicyCheckError(
-                f"{name} returned a payload {p.dtype}{list(p.shape)}, "
-                f"but milestones so far are {q.dtype}{list(q.shape)}"
-            )
+        want = [(w, q.dtype, q.shape) for w, q in _float_leaves(like.payload)]
+        got = [(w, p.dtype, p.shape) for w, p in leaves]
+        if got != want:
+            raise PolicyCheckError(f"{name} returned {_show(got)}, but milestones so far are {_show(want)}")
     return m
 
 
@@ -77,25 +113,15 @@ def check_foresight_policy(
     if len(observations) < 2:
         raise ValueError("check_foresight_policy needs at least two observations (to test that act depends on v)")
     if not isinstance(policy, ForesightPolicy):
-        missing = [
-            m
-            for m in (
-                "chunk_length",
-                "feature_dim",
-                "reset",
-                "predict",
-                "act",
-                "imagine",
-                "milestone_from_obs",
-                "encode",
-            )
-            if not hasattr(policy, m)
-        ]
-        raise PolicyCheckError(f"{type(policy).__name__} lacks ForesightPolicy members: {', '.join(missing)}")
-    length, dim = policy.chunk_length, policy.feature_dim
-    if not (isinstance(length, int) and length > 0 and isinstance(dim, int) and dim > 0):
-        raise PolicyCheckError(f"chunk_length and feature_dim must be positive ints, got {length!r}, {dim!r}")
+        missing = ", ".join(missing_members(policy))
+        raise PolicyCheckError(f"{type(policy).__name__} lacks ForesightPolicy members: {missing}")
+    length, dim = _positive_int("chunk_length", policy.chunk_length), _positive_int("feature_dim", policy.feature_dim)
     o0, o1 = observations[0], observations[1]
+    if _same_obs(o0, o1):
+        raise ValueError(
+            "check_foresight_policy needs two *different* observations (to test that act depends on v); "
+            "observations[0] and observations[1] are identical"
+        )
 
     def episode() -> list[Any]:
         policy.reset(instruction, seed=seed)

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from b2ff_policy.bank import FamiliarFutureBank
-from b2ff_policy.protocol import ForesightPolicy, Milestone, Observation
+from b2ff_policy.protocol import ForesightPolicy, Milestone, Observation, RendersMilestones
 
 CAMERA = "agentview_image"
 
@@ -29,13 +29,12 @@ def milestone_image(
     """One camera image of a milestone (its own images first, else ``policy.render_milestone``)."""
     if milestone.images and camera in milestone.images:
         return np.asarray(milestone.images[camera], np.uint8)
-    render = getattr(policy, "render_milestone", None)
-    if render is None:
+    if not isinstance(policy, RendersMilestones):
         raise TypeError(
             f"{type(policy).__name__} milestones carry no {camera!r} image and the policy has no "
             "render_milestone(env, milestone, like_obs): nothing to display"
         )
-    return np.asarray(render(env, milestone, like)[camera], np.uint8)
+    return np.asarray(policy.render_milestone(env, milestone, like)[camera], np.uint8)
 
 
 def save_filmstrip(
@@ -121,7 +120,7 @@ class ShowBankConfig:
     suite: str = "Object"
     task: int = 0
     init_state: int = 0  # standard LIBERO init state id
-    checkpoint: Path | None = None  # reference-policy dir (default: the shipped one of the suite)
+    policy: str = "reference"  # policy spec (b2ff_policy.policies), e.g. reference,checkpoint=runs/policy/{suite}
     size: int = 12  # M: milestones
     executed: bool = True  # add a second row: the nominal policy's real frames at the same chunk indices
     camera_size: int = 128
@@ -134,10 +133,11 @@ def show_bank(cfg: ShowBankConfig) -> Path:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from b2ff_gym.env import B2FFLiberoEnv
     from b2ff_gym.suites import get_suite
-    from b2ff_policy.reference.policy import ReferencePolicy, shipped_checkpoint
+    from b2ff_policy.policies import make_policy
+    from b2ff_policy.protocol import TaskInfo, reset_policy
 
     name = get_suite(cfg.suite).name
-    policy = ReferencePolicy.load(cfg.checkpoint or shipped_checkpoint(name))
+    policy = make_policy(cfg.policy, name)
     env = B2FFLiberoEnv(
         name,
         obs_mode="rgb+state",
@@ -148,7 +148,7 @@ def show_bank(cfg: ShowBankConfig) -> Path:
     )
     try:
         obs0, info = env.reset(options={"init_state_id": cfg.init_state})
-        policy.reset(info["instruction"])
+        reset_policy(policy, info["instruction"], seed=0, task=TaskInfo.from_info(info, suite=name))
         bank = FamiliarFutureBank.build(policy, obs0, cfg.size)
         real = None
         if cfg.executed:

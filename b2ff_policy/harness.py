@@ -9,7 +9,11 @@ candidate oracle (paper App. F: run every candidate, succeed if any does), whose
 are the counterfactual supervision of the learned selector (``oracle_context``).
 
 Without branching (``branching="off"``, or a policy that is not ``deterministic``) each rule runs its
-own episode from reset, exactly like ``evaluate.run_recovery_episode``.
+own episode from reset, exactly like ``run_recovery_episode``.
+
+The rules' rng (``random``, ``jittered-nominal``) is seeded per instance from (run seed, instance id),
+the same for every rule of the instance (``rule_seed``). The env may be the one ``gym.make`` returns:
+snapshots go to the first ``b2ff_gym.snapshot.Snapshotable`` env under its wrappers.
 
 A policy that returns NaN or a wrong shape fails that episode with the reason recorded; the run goes on.
 """
@@ -18,13 +22,16 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
 import time
 from typing import Any
 
 import numpy as np
 
-from b2ff_policy.protocol import ForesightPolicy, Observation
+from b2ff_gym.snapshot import find_snapshotable
+from b2ff_policy.protocol import ForesightPolicy, Observation, TaskInfo, capabilities
 from b2ff_policy.recovery import RecoveryConfig, RecoveryWrapper
+from b2ff_policy.rollout import bad_chunk, check_chunk_length
 from b2ff_policy.rules import ChosenCandidate, NoFix, make_rule
 from b2ff_policy.triggers import make_trigger
 
@@ -41,14 +48,6 @@ class EvalConfig:
     recovery: RecoveryConfig = RecoveryConfig()  # M, Delta, W, history (paper Sec. 4.1)
     seed: int = 0
     branching: str = "auto"  # auto: on for a deterministic policy | on | off
-
-
-def _bad_chunk(a: Any, L: int) -> str | None:
-    if not isinstance(a, np.ndarray) or a.shape != (L, 7) or not np.all(np.isfinite(a)):
-        shape = getattr(a, "shape", type(a).__name__)
-        finite = bool(np.all(np.isfinite(a))) if isinstance(a, np.ndarray) else False
-        return f"policy returned an invalid chunk (shape {shape}, finite {finite})"
-    return None
 
 
 @dataclasses.dataclass
@@ -75,7 +74,7 @@ def _run_to_end(
         if stop_at_trigger and w.would_trigger(obs, info):
             return obs, info, False, False, None, int(info.get("episode_sim_steps", 0)) - start
         a = w.step(obs, info)
-        bad = _bad_chunk(a, w.chunk_length)
+        bad = bad_chunk(a, w.chunk_length)
         if bad:
             return obs, info, True, False, bad, int(info.get("episode_sim_steps", 0)) - start
         obs, _, term, trunc, info = env.step(a)
@@ -117,14 +116,40 @@ def instance_options(instance: dict[str, Any]) -> dict[str, Any]:
     return {"instance": {k: instance[k] for k in ("suite", "task_id", "init_state_id", "failure")}}
 
 
-def _reset(env: Any, w: RecoveryWrapper, instance: dict[str, Any], seed: int) -> tuple[Observation, dict]:
+def rule_seed(seed: int, instance_id: str) -> int:
+    """The rules' rng seed of one instance: from (run seed, instance id), so ``random`` draws anew on
+    every instance, the same for every rule of the instance (paired design)."""
+    digest = hashlib.sha256(f"{seed}/{instance_id}".encode()).digest()
+    return int.from_bytes(digest[:8], "little")
+
+
+def reset_episode(env: Any, w: RecoveryWrapper, instance: dict[str, Any], seed: int) -> tuple[Observation, dict]:
+    """Reset ``env`` to ``instance`` and ``w`` for it (policy seed, task metadata, the rules' rng)."""
     obs, info = env.reset(seed=seed, options=instance_options(instance))
-    w.reset(info["instruction"], seed=seed)
+    task = TaskInfo.from_info(info, suite=instance.get("suite"))
+    w.reset(info["instruction"], seed=seed, task=task, rule_seed=rule_seed(seed, instance["id"]))
     return obs, info
 
 
-def _deterministic(policy: ForesightPolicy) -> bool:
-    return bool(getattr(policy, "deterministic", False))
+def branching_mode(policy: ForesightPolicy, env: Any, branching: str) -> tuple[bool, str]:
+    """(branched, why): shared-prefix branching for a deterministic policy on a Snapshotable env."""
+    if branching not in BRANCHING:
+        raise ValueError(f"branching {branching!r} is not one of {', '.join(BRANCHING)}")
+    det = capabilities(policy).deterministic
+    try:
+        find_snapshotable(env)
+        snap = True
+    except TypeError:
+        snap = False
+    if branching == "off":
+        return False, "unbranched: --branching off"
+    if not snap:
+        if branching == "on":
+            find_snapshotable(env)  # raises, naming what is missing
+        return False, "unbranched: the env has no snapshot()/restore()"
+    if branching == "on" or det:
+        return True, "shared-prefix branching" + ("" if det else " (forced on a policy not declared deterministic)")
+    return False, "unbranched: the policy does not declare deterministic = True; every rule ran from reset"
 
 
 def run_instance(
@@ -135,13 +160,14 @@ def run_instance(
     With ``want_context`` the oracle's row carries ``"_context"``: the recovery context and labels as
     arrays (``oracle_context``), for the caller to store; it is not JSON.
     """
-    if config.branching not in BRANCHING:
-        raise ValueError(f"branching {config.branching!r} is not one of {', '.join(BRANCHING)}")
     rules = list(config.rules)
     for r in rules:
         if r != ORACLE:
             make_rule(r)  # unknown names fail before any episode runs
-    branched = config.branching == "on" or (config.branching == "auto" and _deterministic(policy))
+    check_chunk_length(env, policy)
+    branched, _ = branching_mode(policy, env, config.branching)
+    if ORACLE in rules:
+        find_snapshotable(env)  # the oracle branches from the failure snapshot: say so before running
     if not branched:
         rows = [_unbranched(env, policy, instance, config, r) for r in rules if r != ORACLE]
         if ORACLE in rules:  # the oracle branches from the failure snapshot in any case
@@ -154,7 +180,7 @@ def run_instance(
 def run_recovery_episode(env: Any, wrapper: RecoveryWrapper, instance: dict[str, Any], *, seed: int = 0) -> dict:
     """One instance, start to end, with an already-built wrapper (no branching); one row."""
     t0 = time.perf_counter()
-    obs, info = _reset(env, wrapper, instance, seed)
+    obs, info = reset_episode(env, wrapper, instance, seed)
     obs, info, _, ok, err, steps = _run_to_end(env, wrapper, obs, info, stop_at_trigger=False)
     run = _Run(ok, int(info.get("episode_sim_steps", 0)), steps, info, wrapper, err, time.perf_counter() - t0)
     return _row(instance, wrapper.rule.name, seed, run, branched=False, prefix_sim_steps=0, reused=False)
@@ -169,7 +195,7 @@ def _branched(env: Any, policy: ForesightPolicy, instance: dict, config: EvalCon
     seed = config.seed
     t0 = time.perf_counter()
     w0 = RecoveryWrapper(policy, NoFix(), make_trigger(config.trigger), config.recovery)
-    obs, info = _reset(env, w0, instance, seed)
+    obs, info = reset_episode(env, w0, instance, seed)
     obs, info, ended, ok, err, prefix = _run_to_end(env, w0, obs, info, stop_at_trigger=True)
     prefix_seconds = time.perf_counter() - t0
     common = {"branched": True, "prefix_sim_steps": prefix}
@@ -180,13 +206,14 @@ def _branched(env: Any, policy: ForesightPolicy, instance: dict, config: EvalCon
             row = _row(instance, r, seed, dataclasses.replace(run, new_sim_steps=prefix if i == 0 else 0), **common)
             rows.append({**row, "reused": i > 0, "labels": [] if r == ORACLE else None})
         return rows
-    snap = env.snapshot()
+    senv = find_snapshotable(env)
+    snap = senv.snapshot()
     obs_f, info_f = copy.deepcopy(obs), copy.deepcopy(info)
     cache: dict[int, _Run] = {}  # candidate position in C_f -> its branch
 
     def branch(rule: Any) -> tuple[_Run, bool]:
         t1 = time.perf_counter()
-        env.restore(snap)
+        senv.restore(snap)
         w = w0.fork(rule)
         a = w.step(copy.deepcopy(obs_f), copy.deepcopy(info_f))  # enters recovery: the rule selects
         sel = w.selection
@@ -195,7 +222,7 @@ def _branched(env: Any, policy: ForesightPolicy, instance: dict, config: EvalCon
             hit = cache[key]
             w.record.modes = list(hit.wrapper.record.modes)  # the same episode as the cached branch
             return dataclasses.replace(hit, wrapper=w, new_sim_steps=0, seconds=time.perf_counter() - t1), True
-        bad = _bad_chunk(a, w.chunk_length)
+        bad = bad_chunk(a, w.chunk_length)
         if bad:
             run = _Run(False, int(info_f.get("episode_sim_steps", 0)), 0, info_f, w, bad, time.perf_counter() - t1)
         else:

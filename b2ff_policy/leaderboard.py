@@ -3,6 +3,14 @@
     b2ff leaderboard                                 # quick: 12 test instances over the shipped suites
     b2ff leaderboard --n 0 --suites Object Spatial   # whole test splits (150 instances per suite)
     b2ff leaderboard --rules no-fix fixed-current oracle --backend ray
+    b2ff leaderboard --policy "reference,checkpoint=runs/policy/{suite}" --suites Goal Long
+    b2ff leaderboard --policy my_pkg.policies:make_vla --suites Goal      # any foresight policy
+
+``--policy`` takes a policy spec (``b2ff_policy.policies``): one spec, a policy per suite. The env is
+made with the policy's ``obs_mode`` and chunk length; a policy not declared ``deterministic`` runs every
+rule from reset (unbranched), and the report says so. Instances whose failure was not injected under
+the policy (the episode ended first, or no valid perturbation) are listed apart and left out of the
+rates and the McNemar pairs.
 
 Rows are the registered rules (``rules.RULES``) plus the candidate oracle as an upper bound; columns
 per suite All / Grip. / Obj. / Lay. and the average over suites, like the paper's per-suite
@@ -31,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from b2ff_policy.harness import BRANCHING, ORACLE, EvalConfig
+from b2ff_policy.policies import PolicySpec, resolve_factory
 from b2ff_policy.runner import BACKENDS, load_done, run_jobs
 
 TYPES = ("gripper_xy", "object_xy", "object_laydown")
@@ -41,8 +50,11 @@ TYPE_SHORT = {"gripper_xy": "Grip.", "object_xy": "Obj.", "object_laydown": "Lay
 class LeaderboardConfig:
     """Compare selection rules on held-out failure instances."""
 
-    suites: tuple[str, ...] = ()  # default: every suite with a shipped reference checkpoint
-    checkpoints: tuple[Path, ...] = ()  # reference-policy dirs, one per suite (default: the shipped ones)
+    # default: every suite with a shipped checkpoint for the reference policy, else all four
+    suites: tuple[str, ...] = ()
+    # policy spec: TARGET[,KEY=VALUE...], TARGET a registered name, an entry point or module:factory;
+    # "{suite}" in a value is the suite (b2ff_policy.policies), e.g. reference,checkpoint=runs/policy/{suite}
+    policy: str = "reference"
     split: str = "test"  # instance split (test: held out; train: for choosing things)
     # instances per suite, balanced over failure types; 0: the whole split (150 on test);
     # None: quick, 12 in all split over the suites
@@ -70,6 +82,7 @@ class LeaderboardConfig:
             if r != ORACLE:
                 make_rule(r)
         make_trigger(self.trigger)
+        resolve_factory(PolicySpec.parse(self.policy).target)
 
 
 QUICK_TOTAL = 12  # the README main job: about 9 min on 2 cores with four suites
@@ -134,26 +147,48 @@ def _key(r: dict[str, Any]) -> tuple:
     return (r["policy"], r["instance"], r["rule"], r["seed"])
 
 
-def _worker(job: tuple[str, str, list[tuple[dict, tuple[str, ...]]], EvalConfig, bool]) -> list[dict]:
+@dataclasses.dataclass(frozen=True)
+class _Job:
+    suite: str
+    policy: str  # the spec
+    items: list[tuple[dict, tuple[str, ...]]]
+    config: EvalConfig
+    want_context: bool
+
+
+def _worker(job: _Job) -> list[dict]:
     """One env and one policy per job; instances of one task in a row (a task switch rebuilds the model)."""
-    import torch
-
     from b2ff_gym.env import B2FFLiberoEnv
-    from b2ff_policy.harness import run_instance
-    from b2ff_policy.reference.policy import ReferencePolicy
+    from b2ff_policy.harness import branching_mode, run_instance
+    from b2ff_policy.policies import fingerprint, make_policy
+    from b2ff_policy.protocol import capabilities
 
-    torch.set_num_threads(1)
-    suite, ckpt, items, cfg, want_context = job
-    policy = ReferencePolicy.load(ckpt)
-    env = B2FFLiberoEnv(suite, inject=True, obs_mode="state", action_chunk=policy.chunk_length)
+    _one_torch_thread()
+    spec = PolicySpec.parse(job.policy)
+    label = spec.label(job.suite)
+    policy = make_policy(spec, job.suite)
+    fp = fingerprint(policy)
+    caps = capabilities(policy)
+    env = B2FFLiberoEnv(job.suite, inject=True, obs_mode=caps.obs_mode, action_chunk=policy.chunk_length)
+    _, how = branching_mode(policy, env, job.config.branching)
     rows: list[dict] = []
     try:
-        for inst, rules in items:
-            for r in run_instance(env, policy, inst, dataclasses.replace(cfg, rules=rules), want_context=want_context):
-                rows.append({"policy": ckpt, **r})
+        for inst, rules in job.items:
+            cfg = dataclasses.replace(job.config, rules=rules)
+            for r in run_instance(env, policy, inst, cfg, want_context=job.want_context):
+                rows.append({"policy": label, **r, "policy_sha": fp["sha"], "policy_fingerprint": fp, "branching": how})
     finally:
         env.close()
     return rows
+
+
+def _one_torch_thread() -> None:
+    """Workers share the cores: one intra-op thread each (where torch is installed)."""
+    try:
+        import torch
+    except ImportError:
+        return
+    torch.set_num_threads(1)
 
 
 def _oracle_path(cfg: LeaderboardConfig, suite: str) -> Path:
@@ -164,48 +199,32 @@ def _oracle_path(cfg: LeaderboardConfig, suite: str) -> Path:
 def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     """Run (resumably) and write the report; returns the JSON summary."""
     from b2ff_gym.instances import load_instances
-    from b2ff_gym.suites import SUITES, get_suite
+    from b2ff_gym.suites import get_suite
     from b2ff_policy import oracle_data
-    from b2ff_policy.reference.policy import CHECKPOINTS, checkpoint_fingerprint, shipped_checkpoint
 
     cfg.validate()
     rules = tuple(cfg.rules) or default_rules()
-    suites = [get_suite(s).name for s in cfg.suites] or [
-        s for s in SUITES if (CHECKPOINTS / s / "config.json").exists()
-    ]
+    spec = PolicySpec.parse(cfg.policy)
+    suites = [get_suite(s).name for s in cfg.suites] or default_suites(spec)
     if not suites:
-        raise FileNotFoundError("no shipped reference checkpoint: pass --suites and --checkpoints")
-    if cfg.checkpoints and len(cfg.checkpoints) != len(suites):
-        raise ValueError(f"give one checkpoint per suite ({len(suites)}), not {len(cfg.checkpoints)}")
-    ckpts = {s: str(c) for s, c in zip(suites, cfg.checkpoints or [shipped_checkpoint(s) for s in suites], strict=True)}
+        raise FileNotFoundError("no shipped reference checkpoint: pass --suites and --policy")
+    labels = {s: spec.label(s) for s in suites}  # the policy's name in the rows
     n = per_suite_n(cfg.n, len(suites))
     insts = {s: balanced(load_instances(s, cfg.split), n) for s in suites}
     ecfg = EvalConfig(rules=rules, trigger=cfg.trigger, seed=cfg.seed, branching=cfg.branching)
     cfg.out.mkdir(parents=True, exist_ok=True)
     path = cfg.out / "episodes.jsonl"
     done = load_done(path, _key)
-    # rows are keyed by checkpoint path; its fingerprint says which version of the directory ran them
-    by_path = {c: checkpoint_fingerprint(c) for c in ckpts.values()}
-    # (rows written before fingerprints existed carry none and are taken as they are)
-    stale = sorted(
-        {
-            r["policy"]
-            for r in done.values()
-            if r["policy"] in by_path and r.get("policy_sha") not in (None, by_path[r["policy"]])
-        }
-    )
-    if stale:
-        raise ValueError(
-            f"{path} holds rows of another version of checkpoint(s) {stale} (its files changed since): "
-            "use another --out, or delete those rows to rerun them"
-        )
+    # rows are keyed by the policy's label; the fingerprint in them says which version ran them
+    for s in suites:
+        _check_fingerprint(done, spec, s, labels[s], {i["id"] for i in insts[s]}, path)
 
     jobs = []
     for s in suites:
         items = []
         for inst in sorted(insts[s], key=lambda i: (i["task_id"], i["id"])):
-            todo = tuple(r for r in rules if (ckpts[s], inst["id"], r, cfg.seed) not in done)
-            orow = done.get((ckpts[s], inst["id"], ORACLE, cfg.seed))
+            todo = tuple(r for r in rules if (labels[s], inst["id"], r, cfg.seed) not in done)
+            orow = done.get((labels[s], inst["id"], ORACLE, cfg.seed))
             if (
                 ORACLE in rules
                 and orow is not None
@@ -216,13 +235,14 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
             if todo:
                 items.append((inst, todo))
         per_job = max(1, min(6, -(-len(items) // max(1, cfg.workers))))
-        jobs += [(s, ckpts[s], items[k : k + per_job], ecfg, ORACLE in rules) for k in range(0, len(items), per_job)]
-    total = sum(len(j[2]) for j in jobs)
+        jobs += [
+            _Job(s, cfg.policy, items[k : k + per_job], ecfg, ORACLE in rules) for k in range(0, len(items), per_job)
+        ]
+    total = sum(len(j.items) for j in jobs)
     meta_by_id = {i["id"]: i for s in suites for i in insts[s]}
 
     def store(rows: list[dict]) -> list[dict]:
         for r in rows:
-            r["policy_sha"] = by_path[r["policy"]]
             ctx = r.pop("_context", None)
             if ctx is not None:
                 inst = meta_by_id[r["instance"]]
@@ -234,6 +254,7 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
                     "bin": r["bin"],
                     "seed": r["seed"],
                     "policy": r["policy"],
+                    "policy_sha": r["policy_sha"],
                     "init_state_id": inst["init_state_id"],
                 }
                 oracle_data.write_sample(_oracle_path(cfg, r["suite"]), r["instance"], r["seed"], ctx, attrs)
@@ -255,15 +276,43 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
         unit="inst",
     )
     wall = time.perf_counter() - t0
-    summary = report(cfg, suites, ckpts, insts, rules, done, wall_seconds=wall, ran_instances=total)
+    summary = report(cfg, suites, labels, insts, rules, done, wall_seconds=wall, ran_instances=total)
     if cfg.qualitative > 0:
         from b2ff_policy.qualitative import write_qualitative
 
-        summary["qualitative"] = write_qualitative(cfg, suites, ckpts, insts, rules, done, summary)
+        summary["qualitative"] = write_qualitative(cfg, suites, labels, insts, rules, done, summary)
         (cfg.out / "leaderboard.json").write_text(json.dumps(summary, indent=1, default=str) + "\n")
         _write_markdown(cfg, summary)
     print((cfg.out / "leaderboard.md").read_text())
     return summary
+
+
+def default_suites(spec: PolicySpec) -> list[str]:
+    """The reference policy on its shipped checkpoints: the suites that have one; any other policy: all."""
+    from b2ff_gym.suites import SUITES
+    from b2ff_policy.reference.policy import CHECKPOINTS
+
+    if spec.target == "reference" and "checkpoint" not in dict(spec.kwargs):
+        return [s for s in SUITES if (CHECKPOINTS / s / "config.json").exists()]
+    return list(SUITES)
+
+
+def _check_fingerprint(done: dict, spec: PolicySpec, suite: str, label: str, ids: set[str], path: Path) -> None:
+    """Refuse to resume into rows of another version of the policy (its code or weights changed since).
+    Only when rows exist is the policy made here, to fingerprint it; rows written before fingerprints
+    existed carry none and are taken as they are."""
+    from b2ff_policy.policies import fingerprint, make_policy
+
+    shas = _shas(done, label, ids)
+    if not shas:
+        return
+    now = fingerprint(make_policy(spec, suite))["sha"]
+    if shas != {now}:
+        raise ValueError(
+            f"{path} holds rows of another version of policy {label!r} on {suite} (fingerprint "
+            f"{', '.join(sorted(shas - {now}))}; now {now}: its code or weights changed): use another --out, "
+            "or delete those rows to rerun them"
+        )
 
 
 def _cell(k: int, n: int) -> dict[str, Any]:
@@ -274,7 +323,7 @@ def _cell(k: int, n: int) -> dict[str, Any]:
 def report(
     cfg: LeaderboardConfig,
     suites: list[str],
-    ckpts: dict[str, str],
+    labels: dict[str, str],
     insts: dict[str, list[dict]],
     rules: tuple[str, ...],
     done: dict,
@@ -282,29 +331,43 @@ def report(
     wall_seconds: float = 0.0,
     ran_instances: int = 0,
 ) -> dict[str, Any]:
-    """Tables from the finished rows of the selected instances: md, csv, json and the PNG."""
+    """Tables from the finished rows of the selected instances: md, csv, json and the PNG.
+
+    An instance with a row whose failure was not injected (``injected`` false: the episode ended before
+    the failure step, or no valid perturbation existed) tests no recovery: it is listed under
+    ``uninjected`` and left out of every rate and McNemar pair of its suite."""
     cells: dict[str, dict[str, dict[str, Any]]] = defaultdict(dict)  # rule -> "suite/type" -> cell
     tests: dict[str, dict[str, dict[str, Any]]] = defaultdict(dict)  # rule -> suite -> mcnemar
     missing = 0
     steps = {"executed": 0, "independent": 0}
+    uninjected: dict[str, list[str]] = {}
+    branching: dict[str, list[str]] = {}
     for s in suites:
-        got = {(i["id"], r): done.get((ckpts[s], i["id"], r, cfg.seed)) for i in insts[s] for r in rules}
+        got = {(i["id"], r): done.get((labels[s], i["id"], r, cfg.seed)) for i in insts[s] for r in rules}
         missing += sum(v is None for v in got.values())
+        uninjected[s] = [
+            i["id"] for i in insts[s] if any(got[(i["id"], r)] and not got[(i["id"], r)]["injected"] for r in rules)
+        ]
+        branching[s] = sorted({x.get("branching") or "" for x in got.values() if x is not None} - {""})
+        for x in got.values():  # the steps a run executed count whether or not the instance is rated
+            if x is not None:
+                steps["executed"] += int(x.get("new_sim_steps", x["sim_steps"]))
+                steps["independent"] += (
+                    sum(x.get("candidate_sim_steps") or []) if x["rule"] == ORACLE else int(x["sim_steps"])
+                )
+        rated = [i for i in insts[s] if i["id"] not in set(uninjected[s])]
         for r in rules:
-            rows = [got[(i["id"], r)] for i in insts[s] if got[(i["id"], r)] is not None]
+            rows = [got[(i["id"], r)] for i in rated if got[(i["id"], r)] is not None]
             cells[r][f"{s}/all"] = _cell(sum(x["success"] for x in rows), len(rows))
             for t in TYPES:
                 sub = [x for x in rows if x["type"] == t]
                 cells[r][f"{s}/{t}"] = _cell(sum(x["success"] for x in sub), len(sub))
             if r != "no-fix" and "no-fix" in rules:
-                pairs = [(got[(i["id"], r)], got[(i["id"], "no-fix")]) for i in insts[s]]
+                pairs = [(got[(i["id"], r)], got[(i["id"], "no-fix")]) for i in rated]
                 pairs = [(a["success"], b["success"]) for a, b in pairs if a is not None and b is not None]
                 b = sum(a and not c for a, c in pairs)
                 c = sum(c and not a for a, c in pairs)
                 tests[r][s] = {"rule_only": b, "no_fix_only": c, "p": mcnemar_exact(b, c), "pairs": len(pairs)}
-            for x in rows:
-                steps["executed"] += int(x.get("new_sim_steps", x["sim_steps"]))
-                steps["independent"] += sum(x.get("candidate_sim_steps") or []) if r == ORACLE else int(x["sim_steps"])
     for r in rules:
         rates = [cells[r][f"{s}/all"]["rate"] for s in suites]
         cells[r]["avg"] = {"rate": float(np.mean(rates)) if rates else math.nan}
@@ -313,8 +376,12 @@ def report(
         "config": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(cfg).items()},
         "rules": list(rules),
         "suites": suites,
-        "checkpoints": ckpts,
+        "policies": labels,
+        "policy_fingerprints": _fingerprints(done, labels, insts, suites),
         "instances": {s: len(insts[s]) for s in suites},
+        "rated_instances": {s: len(insts[s]) - len(uninjected[s]) for s in suites},
+        "uninjected": uninjected,
+        "branching": branching,
         "missing_rows": missing,
         "cells": cells,
         "mcnemar_vs_no_fix": tests,
@@ -327,6 +394,18 @@ def report(
     _write_markdown(cfg, summary)
     _plot(cfg, summary)
     return summary
+
+
+def _fingerprints(done: dict, labels: dict[str, str], insts: dict[str, list[dict]], suites: list[str]) -> dict:
+    """The policy fingerprint sha per suite, as its rows carry it (None: no rows yet)."""
+    out: dict[str, str | None] = {}
+    for s in suites:
+        out[s] = ", ".join(sorted(_shas(done, labels[s], {i["id"] for i in insts[s]}))) or None
+    return out
+
+
+def _shas(done: dict, label: str, ids: set[str]) -> set[str]:
+    return {r.get("policy_sha") for k, r in done.items() if k[0] == label and k[1] in ids} - {None}
 
 
 def _pct(c: dict[str, Any], ci: bool = False) -> str:
@@ -348,10 +427,22 @@ def _write_markdown(cfg: LeaderboardConfig, sm: dict[str, Any]) -> None:
         "Instances: "
         + ", ".join(f"{s} {sm['instances'][s]}" for s in suites)
         + ". Policies: "
-        + ", ".join(f"{s} `{sm['checkpoints'][s]}`" for s in suites)
+        + ", ".join(f"{s} `{sm['policies'][s]}` ({(sm['policy_fingerprints'].get(s) or '?')})" for s in suites)
         + ".",
         "",
     ]
+    for s in suites:
+        un = sm["uninjected"][s]
+        if un:
+            lines.append(
+                f"- {s}: {len(un)} instance(s) not injected under this policy (the episode ended before the "
+                f"failure step, or no valid perturbation), left out of the rates and McNemar pairs "
+                f"({sm['rated_instances'][s]} rated): {', '.join(f'`{i}`' for i in un)}"
+            )
+        if any(b.startswith("unbranched") for b in sm["branching"].get(s, [])):
+            lines.append(f"- {s}: {'; '.join(sm['branching'][s])}.")
+    if lines[-1] != "":
+        lines.append("")
     head = ["rule"]
     for s in suites:
         head += [f"{s} All", *(f"{s} {TYPE_SHORT[t]}" for t in TYPES), f"{s} p"]

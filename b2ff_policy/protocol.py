@@ -13,6 +13,13 @@ A *foresight-driven* policy generates a future subgoal ``v`` (a milestone) and a
 Any VLA (UD-VLA, a diffusion policy with a visual-foresight head, our CPU reference policy)
 implements these few methods; ``b2ff_policy.checker.check_foresight_policy`` verifies an
 implementation the way Gymnasium's env checker verifies an env.
+
+What the harness may use beyond that is declared here too, as small optional Protocols that
+``capabilities(policy)`` checks once at the start of a run: ``Deterministic`` (shared-prefix
+branching), ``DeclaresObservations`` (which ``obs_mode`` the env is made with), ``RendersMilestones``
+(bank filmstrips), ``Fingerprinted`` (which version of a policy produced a row), ``JittersMilestones``
+(how the ``jittered-nominal`` control perturbs a milestone). ``Policy`` is what runs an episode: a
+foresight policy's nominal mode (``NominalPolicy``) and ``RecoveryWrapper`` both satisfy it.
 """
 
 from __future__ import annotations
@@ -35,24 +42,88 @@ class Milestone:
     """A future subgoal ``v`` (paper Eq. (1)): a policy-specific payload, cheap to store.
 
     ``payload`` is whatever the policy conditions on (UD-VLA: future-image tokens; the reference
-    policy: a predicted low-dim state). ``images`` are optional renderings for display only (the bank
-    filmstrip); nothing in B2FF reads them for decisions. ``index`` is the bank index m of an imagined
-    milestone (None for milestones predicted online).
+    policy: a predicted low-dim state): an array, or a dict of arrays. ``images`` are optional
+    renderings for display only (the bank filmstrip); nothing in B2FF reads them for decisions.
+    ``index`` is the bank index m of an imagined milestone (None for milestones predicted online).
     """
 
-    payload: NDArray[Any]
+    payload: NDArray[Any] | dict[str, NDArray[Any]]
     images: dict[str, NDArray[np.uint8]] | None = None
     index: int | None = None
 
     @property
     def nbytes(self) -> int:
-        """Storage of the payload (the paper's 12-milestone UD-VLA bank is 68 KiB)."""
-        return int(np.asarray(self.payload).nbytes)
+        """Storage of the payload and the display images (the paper's 12-milestone UD-VLA bank is 68 KiB)."""
+        return _nbytes(self.payload) + _nbytes(self.images)
 
     def equals(self, other: Milestone) -> bool:
-        """Same payload, bitwise (dtype and shape included)."""
-        a, b = np.asarray(self.payload), np.asarray(other.payload)
-        return a.dtype == b.dtype and a.shape == b.shape and bool(np.array_equal(a, b))
+        """Same payload, bitwise (dtype and shape included; a dict payload field by field)."""
+        return _same(self.payload, other.payload)
+
+
+def _nbytes(x: Any) -> int:
+    if x is None:
+        return 0
+    if isinstance(x, dict):
+        return sum(_nbytes(v) for v in x.values())
+    if isinstance(x, (list, tuple)):
+        return sum(_nbytes(v) for v in x)
+    return int(np.asarray(x).nbytes)
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, dict) or isinstance(b, dict):
+        return (
+            isinstance(a, dict) and isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+        )
+    x, y = np.asarray(a), np.asarray(b)
+    return x.dtype == y.dtype and x.shape == y.shape and bool(np.array_equal(x, y))
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskInfo:
+    """What a policy may know about the episode's task at ``reset`` (from the env's reset info).
+
+    ``object_names`` are the task's objects in ``object_state`` slot order; ``object_mask`` /
+    ``articulation_mask`` mark the real slots of a suite-padded ``object_state``.
+    """
+
+    suite: str | None
+    task_id: int | None
+    instruction: str
+    object_names: tuple[str, ...] = ()
+    object_mask: NDArray[np.bool_] | None = None
+    articulation_mask: NDArray[np.bool_] | None = None
+
+    @classmethod
+    def from_info(cls, info: dict[str, Any], suite: str | None = None) -> TaskInfo:
+        """From a B2FF env's ``reset`` info (``suite``: the env's suite, which info does not carry)."""
+
+        def mask(k: str) -> NDArray[np.bool_] | None:
+            return None if info.get(k) is None else np.asarray(info[k], bool)
+
+        return cls(
+            suite=suite,
+            task_id=None if info.get("task_id") is None else int(info["task_id"]),
+            instruction=str(info.get("instruction", "")),
+            object_names=tuple(info.get("object_names") or ()),
+            object_mask=mask("object_mask"),
+            articulation_mask=mask("articulation_mask"),
+        )
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """Anything that runs an episode: ``reset`` once, then one (L, 7) chunk per decision point.
+
+    A foresight policy's nominal mode (``NominalPolicy``) and ``RecoveryWrapper`` both satisfy it.
+    """
+
+    chunk_length: int
+
+    def reset(self, instruction: str, *, seed: int | None = None, task: TaskInfo | None = None) -> None: ...
+
+    def step(self, obs: Observation, info: dict[str, Any] | None = None) -> ActionChunk: ...
 
 
 @runtime_checkable
@@ -63,16 +134,16 @@ class ForesightPolicy(Protocol):
         chunk_length: L, env steps per action chunk (one decision point per chunk).
         feature_dim: D of ``encode``.
 
-    Optional: ``deterministic = True`` declares that no call changes the policy's later outputs (no
-    sampling state), so the harness may branch every rule from one shared nominal prefix
-    (``b2ff_policy.harness``); without it each rule runs its own episode.
+    Optional members are the Protocols below (``Deterministic``, ``DeclaresObservations``, ...).
+    ``reset`` may omit the ``task`` keyword (older policies); the harness passes it only where accepted.
     """
 
     chunk_length: int
     feature_dim: int
 
-    def reset(self, instruction: str, *, seed: int | None = None) -> None:
-        """Start an episode for ``instruction``; ``seed`` makes every later call reproducible."""
+    def reset(self, instruction: str, *, seed: int | None = None, task: TaskInfo | None = None) -> None:
+        """Start an episode for ``instruction``; ``seed`` makes every later call reproducible; ``task``:
+        the episode's task metadata (suite, task id, object names and masks)."""
         ...
 
     def predict(self, obs: Observation) -> tuple[Milestone, ActionChunk]:
@@ -94,3 +165,115 @@ class ForesightPolicy(Protocol):
     def encode(self, x: Observation | Milestone) -> NDArray[np.float32]:
         """(D,) float32 frozen features of an observation or a milestone, in one space (App. C.1)."""
         ...
+
+
+# ---------------------------------------------------------------------- optional members
+OBS_MODES = ("state", "rgb", "rgb+state")  # the B2FF env's observation modes (b2ff_gym.env.OBS_MODES)
+
+
+@runtime_checkable
+class Deterministic(Protocol):
+    """``deterministic = True``: no call changes the policy's later outputs (no sampling state), so the
+    harness branches every rule from one shared nominal prefix; without it each rule runs from reset."""
+
+    deterministic: bool
+
+
+@runtime_checkable
+class DeclaresObservations(Protocol):
+    """``obs_mode``: the env observation mode the policy reads (``state``, ``rgb`` or ``rgb+state``);
+    undeclared: ``state``. Image modes render a frame at each decision point only."""
+
+    obs_mode: str
+
+
+@runtime_checkable
+class RendersMilestones(Protocol):
+    """``render_milestone(env, milestone, like) -> {camera: image}``: pictures of a milestone for the bank
+    filmstrip (display only). Without it the filmstrip shows the milestones' own ``images``, if any."""
+
+    def render_milestone(self, env: Any, milestone: Milestone, like: Observation) -> dict[str, Any]: ...
+
+
+@runtime_checkable
+class Fingerprinted(Protocol):
+    """``fingerprint() -> dict`` of JSON values (version, code hash, weights hash ...): which version of
+    the policy produced a row; rows, label files and checkpoints carry it. Undeclared: a hash of the
+    policy class's source file (``b2ff_policy.policies.fingerprint``)."""
+
+    def fingerprint(self) -> dict[str, Any]: ...
+
+
+@runtime_checkable
+class JittersMilestones(Protocol):
+    """``jitter_milestone(milestone, rng, sigma, reference) -> Milestone``: the ``jittered-nominal``
+    control's perturbation (e.g. continuous fields only). Undeclared: Gaussian noise on the whole float
+    payload, scaled by its distance to ``reference`` (the observation's own milestone)."""
+
+    def jitter_milestone(
+        self, milestone: Milestone, rng: np.random.Generator, sigma: float, reference: Milestone
+    ) -> Milestone: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class Capabilities:
+    """What the harness may rely on for one policy, checked once at the start of a run."""
+
+    deterministic: bool
+    obs_mode: str
+    renders_milestones: bool
+    accepts_task: bool
+
+    @property
+    def needs_images(self) -> bool:
+        return self.obs_mode != "state"
+
+
+def capabilities(policy: Any) -> Capabilities:
+    """Check the optional members a policy declares and say what they enable; a clear error if one is
+    declared wrongly (a non-bool ``deterministic``, an unknown ``obs_mode``)."""
+    det = getattr(policy, "deterministic", False)
+    if not isinstance(det, (bool, np.bool_)):
+        raise TypeError(f"{type(policy).__name__}.deterministic must be a bool, got {det!r}")
+    mode = getattr(policy, "obs_mode", "state")
+    if mode not in OBS_MODES:
+        raise ValueError(f"{type(policy).__name__}.obs_mode {mode!r} is not one of {', '.join(OBS_MODES)}")
+    return Capabilities(
+        deterministic=bool(det),
+        obs_mode=mode,
+        renders_milestones=isinstance(policy, RendersMilestones),
+        accepts_task=accepts_task(policy),
+    )
+
+
+def accepts_task(policy: Any) -> bool:
+    """Whether ``policy.reset`` takes the ``task`` keyword (policies written before it do not)."""
+    import inspect
+
+    try:
+        params = inspect.signature(getattr(policy, "reset", None)).parameters
+    except (TypeError, ValueError):
+        return False
+    return "task" in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+
+
+def reset_policy(policy: Any, instruction: str, *, seed: int | None, task: TaskInfo | None) -> None:
+    """``policy.reset`` with ``task`` where the policy accepts it (keeps older policies working)."""
+    if task is not None and accepts_task(policy):
+        policy.reset(instruction, seed=seed, task=task)
+    else:
+        policy.reset(instruction, seed=seed)
+
+
+class NominalPolicy:
+    """A foresight policy's nominal mode as a ``Policy``: ``step`` is the chunk of ``predict`` (joint mode)."""
+
+    def __init__(self, policy: ForesightPolicy) -> None:
+        self.policy = policy
+        self.chunk_length = policy.chunk_length
+
+    def reset(self, instruction: str, *, seed: int | None = None, task: TaskInfo | None = None) -> None:
+        reset_policy(self.policy, instruction, seed=seed, task=task)
+
+    def step(self, obs: Observation, info: dict[str, Any] | None = None) -> ActionChunk:
+        return self.policy.predict(obs)[1]

@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from b2ff_policy.harness import ORACLE, instance_options
+from b2ff_policy.harness import ORACLE, instance_options, reset_episode
+from b2ff_policy.protocol import TaskInfo, reset_policy
 
 BAR = {"joint": (40, 170, 60), "action-only": (240, 140, 20)}
 
@@ -40,8 +41,7 @@ def _best_rule(summary: dict[str, Any], suite: str, rules: tuple[str, ...]) -> s
 def record_episode(env: Any, wrapper: Any, instance: dict[str, Any], seed: int) -> dict[str, Any]:
     """Replay one wrapped episode step by step (``env`` made with ``action_chunk=None`` and
     ``render_mode="rgb_array"``); frames with the mode bar, decision-point frames, outcome."""
-    obs, info = env.reset(seed=seed, options=instance_options(instance))
-    wrapper.reset(info["instruction"], seed=seed)
+    obs, info = reset_episode(env, wrapper, instance, seed)  # as the harness does: same seeds, same rows
     frames, decisions = [], [env.render()]
     term = trunc = False
     while not (term or trunc):
@@ -69,7 +69,7 @@ def record_episode(env: Any, wrapper: Any, instance: dict[str, Any], seed: int) 
     }
 
 
-def _filmstrip(env, policy, inst, cfg, done, ckpt, summary, rules, ep, shown_rule, png) -> None:
+def _filmstrip(env, policy, inst, cfg, done, label, summary, rules, ep, shown_rule, png) -> None:
     """The bank imagined from o_0 (rebuilt: it depends on o_0 only), C_f framed (green: the oracle's
     successful candidates, blue: failing ones), the best bank rule's choice boxed red; below, the frames
     the video's rule reached at each decision point."""
@@ -77,9 +77,9 @@ def _filmstrip(env, policy, inst, cfg, done, ckpt, summary, rules, ep, shown_rul
     from b2ff_policy.display import bank_filmstrip
 
     obs0, info = env.reset(seed=cfg.seed, options=instance_options(inst))
-    policy.reset(info["instruction"], seed=cfg.seed)
+    reset_policy(policy, info["instruction"], seed=cfg.seed, task=TaskInfo.from_info(info, suite=inst["suite"]))
     bank = FamiliarFutureBank.build(policy, obs0, BankConfig().size)
-    row = lambda r: done.get((ckpt, inst["id"], r, cfg.seed))  # noqa: E731
+    row = lambda r: done.get((label, inst["id"], r, cfg.seed))  # noqa: E731
     anyrow = next((row(r) for r in rules if row(r) and row(r).get("candidate_indices")), None)
     cands = list(anyrow["candidate_indices"]) if anyrow else []
     if cands:
@@ -113,7 +113,7 @@ def _filmstrip(env, policy, inst, cfg, done, ckpt, summary, rules, ep, shown_rul
 def write_qualitative(
     cfg: Any,
     suites: list[str],
-    ckpts: dict[str, str],
+    labels: dict[str, str],
     insts: dict[str, list[dict]],
     rules: tuple[str, ...],
     done: dict,
@@ -124,8 +124,9 @@ def write_qualitative(
     import imageio.v2 as imageio
 
     from b2ff_gym.env import B2FFLiberoEnv
+    from b2ff_policy.policies import make_policy
+    from b2ff_policy.protocol import capabilities
     from b2ff_policy.recovery import RecoveryWrapper
-    from b2ff_policy.reference.policy import ReferencePolicy
     from b2ff_policy.rules import make_rule
     from b2ff_policy.triggers import make_trigger
 
@@ -133,14 +134,18 @@ def write_qualitative(
     qdir.mkdir(parents=True, exist_ok=True)
     out: list[dict[str, Any]] = []
     for s in suites:
-        policy = ReferencePolicy.load(ckpts[s])
-        oracle_rows = {i["id"]: done.get((ckpts[s], i["id"], ORACLE, cfg.seed)) for i in insts[s]}
+        policy = make_policy(cfg.policy, s)
+        oracle_rows = {i["id"]: done.get((labels[s], i["id"], ORACLE, cfg.seed)) for i in insts[s]}
         best = _best_rule(summary, s, rules)
         shown = [r for r in ("no-fix", best) if r is not None and r in rules]
         if not shown:
             continue
         env = B2FFLiberoEnv(
-            s, inject=True, obs_mode="state", decision_chunk=policy.chunk_length, render_mode="rgb_array"
+            s,
+            inject=True,
+            obs_mode=capabilities(policy).obs_mode,
+            decision_chunk=policy.chunk_length,
+            render_mode="rgb_array",
         )
         try:
             for inst in _pick_instances(insts[s], oracle_rows, cfg.qualitative):
@@ -156,7 +161,7 @@ def write_qualitative(
                     ep = record_episode(env, w, inst, cfg.seed)
                     mp4 = qdir / f"{inst['id']}_{r}.mp4"
                     imageio.mimsave(mp4, ep["frames"], fps=20, macro_block_size=1)
-                    row = done.get((ckpts[s], inst["id"], r, cfg.seed))
+                    row = done.get((labels[s], inst["id"], r, cfg.seed))
                     same = row is not None and row["success"] == ep["success"] and row["sim_steps"] == ep["sim_steps"]
                     entry["videos"].append(
                         {
@@ -170,7 +175,7 @@ def write_qualitative(
                         strip_ep = ep
                 assert strip_ep is not None
                 png = qdir / f"{inst['id']}_bank.png"
-                _filmstrip(env, policy, inst, cfg, done, ckpts[s], summary, rules, strip_ep, shown[-1], png)
+                _filmstrip(env, policy, inst, cfg, done, labels[s], summary, rules, strip_ep, shown[-1], png)
                 entry["filmstrip"] = str(png.relative_to(cfg.out))
                 out.append(entry)
         finally:

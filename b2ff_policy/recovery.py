@@ -9,9 +9,9 @@
         else:      (v_t, a_t) ~ pi(v, a | I, o_t)                       joint mode
         execute a_t
 
-The wrapper is itself a policy: ``reset(instruction, seed=)`` then ``step(obs, info) -> (L, 7)`` per
-decision point. ``record`` holds the episode's bank, f, candidates, scores, the chosen offset and which
-mode produced each chunk.
+The wrapper is itself a ``protocol.Policy``: ``reset(instruction, seed=, task=)`` then
+``step(obs, info) -> (L, 7)`` per decision point. ``record`` holds the episode's bank, f, candidates,
+scores, the chosen offset and which mode produced each chunk.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from b2ff_policy.bank import BankConfig, FamiliarFutureBank
-from b2ff_policy.protocol import ActionChunk, ForesightPolicy, Observation
+from b2ff_policy.protocol import ActionChunk, ForesightPolicy, Observation, TaskInfo, reset_policy
 from b2ff_policy.rules import RecoveryContext, Selection, SelectionRule
 from b2ff_policy.triggers import Trigger
 
@@ -81,11 +81,17 @@ class RecoveryWrapper:
         self.history: list[Observation] = []
         self.rng = np.random.default_rng(seed)
 
-    def reset(self, instruction: str, *, seed: int | None = None) -> None:
-        """Start an episode; the bank is built from the first observation given to ``step``."""
-        self.policy.reset(instruction, seed=seed)
+    def reset(
+        self, instruction: str, *, seed: int | None = None, task: TaskInfo | None = None, rule_seed: int | None = None
+    ) -> None:
+        """Start an episode; the bank is built from the first observation given to ``step``.
+
+        ``seed`` seeds the policy; ``rule_seed`` the rules' rng (``random``, ``jittered-nominal``), by
+        default ``seed``. The harness gives each instance its own (``harness.rule_seed``), the same for
+        every rule of that instance (paired design)."""
+        reset_policy(self.policy, instruction, seed=seed, task=task)
         self.trigger.reset()
-        self._reset_state(seed)
+        self._reset_state(seed if rule_seed is None else rule_seed)
         self.record = EpisodeRecord(instruction=instruction)
 
     def step(self, obs: Observation, info: dict[str, Any] | None = None) -> ActionChunk:

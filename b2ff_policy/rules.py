@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from b2ff_policy.bank import Candidate
-from b2ff_policy.protocol import ForesightPolicy, Milestone, Observation
+from b2ff_policy.protocol import ForesightPolicy, JittersMilestones, Milestone, Observation
 from b2ff_policy.registry import create
 
 
@@ -136,8 +136,10 @@ class VisualNearest(_Rule):
 
 class JitteredNominal(_Rule):
     """Control the paper lacks: each recovery chunk's subgoal is re-predicted from the current observation
-    and perturbed with seeded Gaussian noise (std ``sigma`` in the policy's payload units, times the
-    payload's own scale). Any gain from milestone *selection* must beat this."""
+    and perturbed with seeded noise. A policy says how its milestones are jittered
+    (``protocol.JittersMilestones``); by default Gaussian noise of std ``sigma`` times the payload's own
+    scale (its distance to the observation's milestone) on the whole float payload. Any gain from
+    milestone *selection* must beat this."""
 
     name, uses_bank, holds_selection = "jittered-nominal", False, False
 
@@ -146,17 +148,28 @@ class JitteredNominal(_Rule):
 
     def select(self, ctx: RecoveryContext) -> Selection:
         v, _ = ctx.policy.predict(ctx.obs)
-        p = np.asarray(v.payload)
-        if p.dtype.kind != "f":
-            raise ValueError("jittered-nominal needs a continuous milestone payload (float)")
+        p = v.payload
+        if not isinstance(ctx.policy, JittersMilestones) and (isinstance(p, dict) or np.asarray(p).dtype.kind != "f"):
+            raise ValueError(
+                "jittered-nominal needs a float array payload, or a policy with jitter_milestone() "
+                f"(protocol.JittersMilestones); {type(ctx.policy).__name__} has neither"
+            )
         return Selection(v)
 
     def chunk_milestone(self, sel: Selection, k: int, obs: Observation, ctx: RecoveryContext) -> Milestone:
         v, _ = ctx.policy.predict(obs)
-        p = np.asarray(v.payload)
-        scale = np.abs(p - np.asarray(ctx.policy.milestone_from_obs(obs).payload)) + 1e-3
-        noisy = p + ctx.rng.normal(0.0, self.sigma, p.shape) * scale
-        return Milestone(payload=noisy.astype(p.dtype))
+        ref = ctx.policy.milestone_from_obs(obs)
+        if isinstance(ctx.policy, JittersMilestones):
+            return ctx.policy.jitter_milestone(v, ctx.rng, self.sigma, ref)
+        return gaussian_jitter(v, ctx.rng, self.sigma, ref)
+
+
+def gaussian_jitter(v: Milestone, rng: np.random.Generator, sigma: float, reference: Milestone) -> Milestone:
+    """The default jitter: N(0, sigma) times |payload - reference| + 1e-3, on the whole float payload."""
+    p = np.asarray(v.payload)
+    scale = np.abs(p - np.asarray(reference.payload)) + 1e-3
+    noisy = p + rng.normal(0.0, sigma, p.shape) * scale
+    return Milestone(payload=noisy.astype(p.dtype))
 
 
 class ChosenCandidate(_Rule):

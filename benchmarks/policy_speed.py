@@ -1,7 +1,7 @@
 """Per-call CPU latency of a foresight policy (issue 4, section 4): predict, act, imagine, encode, and a
 12-milestone familiar-future bank (paper: joint 7.47 s, action-only 2.15 s, bank 190 s on a GPU).
 
-    python benchmarks/policy_speed.py --checkpoint b2ff_policy/checkpoints/Object
+    python benchmarks/policy_speed.py --suite Object --policy reference
 
 Observations come from a real env reset (no renderer). Writes ``runs/bench/policy_speed.json``.
 """
@@ -19,7 +19,8 @@ import tyro
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    checkpoint: Path = Path("b2ff_policy/checkpoints/Object")  # a ReferencePolicy checkpoint dir
+    suite: str = "Object"
+    policy: str = "reference"  # policy spec (b2ff_policy.policies)
     task_id: int = 0
     repeats: int = 200  # timed calls per method
     bank_size: int = 12  # M (paper Sec. 4.1)
@@ -41,13 +42,15 @@ def main(args: Args) -> None:
     import torch
 
     from b2ff_gym.env import B2FFLiberoEnv
-    from b2ff_policy.reference.policy import ReferencePolicy
+    from b2ff_policy.policies import PolicySpec, fingerprint, make_policy
+    from b2ff_policy.protocol import TaskInfo, capabilities, reset_policy
 
     torch.set_num_threads(args.threads)
-    p = ReferencePolicy.load(args.checkpoint)
-    env = B2FFLiberoEnv(p.suite, obs_mode="state", task_id=args.task_id, action_chunk=p.chunk_length)
+    p = make_policy(args.policy, args.suite)
+    mode = capabilities(p).obs_mode
+    env = B2FFLiberoEnv(args.suite, obs_mode=mode, task_id=args.task_id, action_chunk=p.chunk_length)
     obs, info = env.reset(seed=0, options={"init_state_id": 0})
-    p.reset(info["instruction"])
+    reset_policy(p, info["instruction"], seed=0, task=TaskInfo.from_info(info, suite=env.suite.name))
     v, _ = p.predict(obs)
 
     def bank() -> None:
@@ -56,7 +59,8 @@ def main(args: Args) -> None:
             m = p.imagine(m)
 
     res = {
-        "checkpoint": str(args.checkpoint),
+        "policy": PolicySpec.parse(args.policy).label(env.suite.name),
+        "policy_sha": fingerprint(p)["sha"],
         "threads": args.threads,
         "predict": _time(lambda: p.predict(obs), args.repeats),
         "act": _time(lambda: p.act(obs, v), args.repeats),

@@ -1,10 +1,11 @@
-"""Reference-policy nominal success per LIBERO task over its init states (issue 4, section 3).
+"""A policy's nominal success per LIBERO task over its init states (issue 4, section 3).
 
     python benchmarks/policy_success.py --suites Object                      # 10 tasks x 50 init states
-    python benchmarks/policy_success.py --suites Object --tasks 0 --n-init 10 --checkpoints runs/policy
+    python benchmarks/policy_success.py --suites Object --tasks 0 --n-init 10 \
+        --policy "reference,checkpoint=runs/policy/{suite}"
 
 Standard (un-injected) LIBERO ids, joint mode only (no recovery). One JSONL line per episode in
-``runs/bench/policy_success.jsonl`` (resumable: finished (checkpoint, suite, task, init) are skipped);
+``runs/bench/policy_success.jsonl`` (resumable: finished (policy, suite, task, init) are skipped);
 the per-task table with per-suite means is printed and written as markdown.
 """
 
@@ -23,30 +24,33 @@ class Args:
     suites: tuple[str, ...] = ("Object", "Spatial", "Goal", "Long")  # suites to evaluate
     tasks: tuple[int, ...] = ()  # task ids (empty: all)
     n_init: int = 50  # init states per task (the first n)
-    checkpoints: Path = Path("b2ff_policy/checkpoints")  # <dir>/<suite>/ (config.json + model.safetensors)
+    policy: str = "reference"  # policy spec (b2ff_policy.policies); default: the shipped checkpoints
     workers: int = 2  # processes (one env each)
     out: Path = Path("runs/bench/policy_success.jsonl")  # per-episode results (resumable)
     table: Path = Path("runs/bench/policy_success.md")  # per-task markdown table
 
 
 def _run_task(job: tuple[str, str, int, list[int]]) -> list[dict]:
-    import torch
-
     from b2ff_gym.env import B2FFLiberoEnv
-    from b2ff_policy.reference.policy import ReferencePolicy
+    from b2ff_policy.leaderboard import _one_torch_thread
+    from b2ff_policy.policies import PolicySpec, fingerprint, make_policy
+    from b2ff_policy.protocol import capabilities
     from b2ff_policy.rollout import run_policy_episode
 
-    torch.set_num_threads(1)
-    ckpt, suite, task, inits = job
-    policy = ReferencePolicy.load(ckpt)
-    env = B2FFLiberoEnv(suite, obs_mode="state", task_id=task, action_chunk=policy.chunk_length)
+    _one_torch_thread()
+    spec, suite, task, inits = job
+    policy = make_policy(spec, suite)
+    sha = fingerprint(policy)["sha"]
+    mode = capabilities(policy).obs_mode
+    env = B2FFLiberoEnv(suite, obs_mode=mode, task_id=task, action_chunk=policy.chunk_length)
     rows = []
     for i in inits:
         t0 = time.perf_counter()
         ep = run_policy_episode(env, policy, {"task_id": task, "init_state_id": i})
         rows.append(
             {
-                "checkpoint": ckpt,
+                "policy": PolicySpec.parse(spec).label(suite),
+                "policy_sha": sha,
                 "suite": suite,
                 "task_id": task,
                 "init_state_id": i,
@@ -61,30 +65,31 @@ def _run_task(job: tuple[str, str, int, list[int]]) -> list[dict]:
 
 
 def _key(r: dict) -> tuple:
-    return (r["checkpoint"], r["suite"], r["task_id"], r["init_state_id"])
+    return (r["policy"], r["suite"], r["task_id"], r["init_state_id"])
 
 
 def main(args: Args) -> None:
     from b2ff_gym.suites import get_suite, num_tasks, task_meta
+    from b2ff_policy.policies import PolicySpec, resolve_factory
 
+    spec = PolicySpec.parse(args.policy)
+    resolve_factory(spec.target)  # an unknown policy fails here, not in every worker
     done = load_done(args.out, _key)
     jobs = []
     for s in args.suites:
         name = get_suite(s).name
-        ckpt = str(args.checkpoints / name)
-        if not (Path(ckpt) / "config.json").exists():
-            raise SystemExit(f"no checkpoint at {ckpt}: train one with `b2ff train-policy --suite {s}`")
+        label = spec.label(name)
         for t in args.tasks or range(num_tasks(name)):
             n = min(args.n_init, task_meta(name, t)["n_init_states"])
-            todo = [i for i in range(n) if (ckpt, name, t, i) not in done]
-            jobs += [(ckpt, name, t, todo[k : k + 10]) for k in range(0, len(todo), 10)]
+            todo = [i for i in range(n) if (label, name, t, i) not in done]
+            jobs += [(args.policy, name, t, todo[k : k + 10]) for k in range(0, len(todo), 10)]
     total = sum(len(j[3]) for j in jobs)
     run_jobs(args.out, _run_task, jobs, total, workers=args.workers, desc="policy episodes", key=_key, done=done)
     lines = ["| suite | task | instruction | success | episodes | mean steps |", "|---|---|---|---|---|---|"]
     means = []
     for s in args.suites:
         name = get_suite(s).name
-        ckpt = str(args.checkpoints / name)
+        ckpt = spec.label(name)
         suite_rows = []
         for t in args.tasks or range(num_tasks(name)):
             n = min(args.n_init, task_meta(name, t)["n_init_states"])

@@ -27,7 +27,7 @@ import tyro
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    checkpoint: Path = Path("b2ff_policy/checkpoints/Object")
+    policy: str = "reference"  # policy spec (b2ff_policy.policies), on Object
     repeats: int = 300  # timed calls per measurement
     throughput_n: int = 6  # instances per throughput run (0: skip)
     out: Path = Path("runs/bench/recovery_speed.json")
@@ -49,25 +49,28 @@ def main(args: Args) -> None:
     from b2ff_gym.env import B2FFLiberoEnv
     from b2ff_policy.bank import BankConfig, FamiliarFutureBank
     from b2ff_policy.leaderboard import LeaderboardConfig, run_leaderboard
+    from b2ff_policy.policies import make_policy
+    from b2ff_policy.protocol import TaskInfo, capabilities, reset_policy
     from b2ff_policy.recovery import RecoveryWrapper
-    from b2ff_policy.reference.policy import ReferencePolicy
     from b2ff_policy.rules import RULES, RecoveryContext, make_rule
     from b2ff_policy.triggers import make_trigger
 
     torch.set_num_threads(1)
-    policy = ReferencePolicy.load(args.checkpoint)
-    env = B2FFLiberoEnv("Object", obs_mode="state", task_id=0, action_chunk=policy.chunk_length)
+    policy = make_policy(args.policy, "Object")
+    mode = capabilities(policy).obs_mode
+    env = B2FFLiberoEnv("Object", obs_mode=mode, task_id=0, action_chunk=policy.chunk_length)
     obs0, info = env.reset(options={"init_state_id": 0})
-    policy.reset(info["instruction"])
+    task = TaskInfo.from_info(info, suite="Object")
+    reset_policy(policy, info["instruction"], seed=0, task=task)
     obs = obs0
     for _ in range(3):
         obs, *_ = env.step(policy.predict(obs)[1])
     env.close()
-    res: dict = {"checkpoint": str(args.checkpoint), "torch_threads": 1}
+    res: dict = {"policy": args.policy, "torch_threads": 1}
 
     # wrapper overhead per nominal chunk (the bank is built at the first step, outside the timing)
     w = RecoveryWrapper(policy, make_rule("no-fix"), make_trigger("controlled"))
-    w.reset(info["instruction"], seed=0)
+    w.reset(info["instruction"], seed=0, task=task)
     w.step(obs0, {})
     direct = _time(lambda: policy.predict(obs), args.repeats)
     wrapped = _time(lambda: w.step(obs, {}), args.repeats)
@@ -112,7 +115,7 @@ def main(args: Args) -> None:
                     workers=workers,
                     qualitative=0,
                     out=out,
-                    checkpoints=(args.checkpoint,),
+                    policy=args.policy,
                     suites=("Object",),
                     branching=branching,
                 )

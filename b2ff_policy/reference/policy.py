@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from b2ff_gym.suites import unpad_object_state
-from b2ff_policy.protocol import ActionChunk, Milestone
+from b2ff_policy.protocol import ActionChunk, Milestone, TaskInfo
 from b2ff_policy.reference.features import FeatureSpec
 
 CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"  # shipped: checkpoints/<suite>/
@@ -55,7 +55,9 @@ class ReferencePolicy:
 
     deterministic = True  # plain feed-forward networks: shared-prefix branching is exact
 
-    def __init__(self, net: Any, meta: dict[str, Any]) -> None:
+    obs_mode = "state"  # reads obs["state"] and obs["object_state"]: the env needs no renderer
+
+    def __init__(self, net: Any, meta: dict[str, Any], path: Path | None = None) -> None:
         import torch
 
         self.net = net.eval()
@@ -70,6 +72,7 @@ class ReferencePolicy:
         self._torch = torch
         self._mu = net.mu.numpy().astype(np.float32)
         self._sd = net.sd.numpy().astype(np.float32)
+        self.path = path
 
     # ------------------------------------------------------------------ loading
     @classmethod
@@ -84,12 +87,27 @@ class ReferencePolicy:
         meta = json.loads((path / "config.json").read_text())
         net = build_net(ModelConfig(**meta["model"]))
         net.load_state_dict(load_file(str(path / "model.safetensors")))
-        return cls(net, meta)
+        return cls(net, meta, path)
+
+    def fingerprint(self) -> dict[str, Any]:
+        """Which version ran (``protocol.Fingerprinted``): the checkpoint's files (not their path, so
+        clones agree) and the policy's code."""
+        from b2ff_policy.policies import source_hash
+        from b2ff_policy.reference import features, model
+
+        return {
+            "policy": "reference",
+            "suite": self.suite,
+            "weights": None if self.path is None else checkpoint_fingerprint(self.path),
+            "code": source_hash(ReferencePolicy) + source_hash(model) + source_hash(features),
+        }
 
     # ------------------------------------------------------------------ protocol
-    def reset(self, instruction: str, *, seed: int | None = None) -> None:
+    def reset(self, instruction: str, *, seed: int | None = None, task: TaskInfo | None = None) -> None:
         """Select the task of ``instruction`` (one of the suite's; the networks are deterministic, so
-        ``seed`` changes nothing)."""
+        ``seed`` changes nothing). With ``task``, its suite and task id must agree with the checkpoint."""
+        if task is not None and task.suite is not None and task.suite != self.suite:
+            raise ValueError(f"this checkpoint is a {self.suite} policy, the episode is a {task.suite} task")
         if instruction not in self.instructions:
             close = difflib.get_close_matches(instruction, self.instructions, n=1)
             hint = f"; closest: {close[0]!r}" if close else ""

@@ -59,6 +59,7 @@ def test_report_counts_pairs_and_writes_every_file(tmp_path):
                 "rule": rule,
                 "type": inst["failure"]["type"],
                 "success": ok,
+                "injected": True,
                 "sim_steps": 100,
             }
             row["new_sim_steps"] = 100 if rule == "no-fix" else 40
@@ -77,6 +78,36 @@ def test_report_counts_pairs_and_writes_every_file(tmp_path):
     assert len(rows) == 3 * 4 and {r["rule"] for r in rows} == {"no-fix", "fixed-current", ORACLE}
     assert json.loads((tmp_path / "leaderboard.json").read_text())["instances"] == {"Object": 6}
     assert (tmp_path / "success_by_type.png").stat().st_size > 10_000
+
+
+def test_uninjected_instances_leave_the_rates_and_the_pairs(tmp_path):
+    """An instance whose failure was not injected under the policy tests no recovery: listed apart in the
+    header, out of every cell and McNemar pair (it used to count as a failure of every rule)."""
+    cfg = LeaderboardConfig(out=tmp_path, suites=("Object",))
+    insts = {"Object": [_inst(i, t) for i, t in enumerate(["gripper_xy", "object_xy", "object_laydown"] * 2)]}
+    injected = [True, True, False, True, True, False]
+    nofix = [True, False, False, True, False, False]
+    fixed = [True, True, False, False, False, True]
+    done = {}
+    for i, inst in enumerate(insts["Object"]):
+        for rule, ok in (("no-fix", nofix[i]), ("fixed-current", fixed[i])):
+            done[("ck", inst["id"], rule, 0)] = {
+                "instance": inst["id"],
+                "rule": rule,
+                "type": inst["failure"]["type"],
+                "success": ok,
+                "injected": injected[i],
+                "sim_steps": 100,
+            }
+    sm = report(cfg, ["Object"], {"Object": "ck"}, insts, ("no-fix", "fixed-current"), done)
+    assert sm["uninjected"] == {"Object": ["x-2", "x-5"]} and sm["rated_instances"] == {"Object": 4}
+    c = sm["cells"]["fixed-current"]["Object/all"]
+    assert (c["k"], c["n"]) == (2, 4)  # x-5 succeeded but is not counted: nothing was injected there
+    assert sm["cells"]["no-fix"]["Object/object_laydown"]["n"] == 0  # both laydowns uninjected
+    t = sm["mcnemar_vs_no_fix"]["fixed-current"]["Object"]
+    assert (t["pairs"], t["rule_only"], t["no_fix_only"]) == (4, 1, 1)
+    md = (tmp_path / "leaderboard.md").read_text()
+    assert "2 instance(s) not injected" in md and "`x-2`, `x-5`" in md
 
 
 @pytest.mark.slow
@@ -108,12 +139,15 @@ def test_real_short_leaderboard_run_and_resume(tmp_path):
     # a second run finds everything done: no new episodes
     sm2 = run_leaderboard(LeaderboardConfig(**{**cfg.__dict__, "qualitative": 0}))
     assert sm2["ran_instances"] == 0 and len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 3
-    # rows carry the checkpoint's fingerprint; rows of a changed checkpoint at the same path are refused
+    # rows carry the policy's own fingerprint (weights and code); rows of another version are refused
     from b2ff_policy.reference.policy import checkpoint_fingerprint, shipped_checkpoint
 
-    assert {r["policy_sha"] for r in rows.values()} == {checkpoint_fingerprint(shipped_checkpoint("Object"))}
+    assert {r["policy"] for r in rows.values()} == {"reference"}
+    fp = rows["no-fix"]["policy_fingerprint"]
+    assert fp["weights"] == checkpoint_fingerprint(shipped_checkpoint("Object")) and fp["code"]
+    assert {r["policy_sha"] for r in rows.values()} == {fp["sha"]}
     edited = [json.loads(x) for x in lines]
     edited[0]["policy_sha"] = "0" * 16
     (tmp_path / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in edited))
-    with pytest.raises(ValueError, match="another version of checkpoint"):
+    with pytest.raises(ValueError, match="another version of policy 'reference'"):
         run_leaderboard(LeaderboardConfig(**{**cfg.__dict__, "qualitative": 0}))
