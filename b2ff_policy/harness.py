@@ -187,14 +187,16 @@ def run_recovery_episode(env: Any, wrapper: RecoveryWrapper, instance: dict[str,
 
 
 def _unbranched(env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, rule: str) -> dict:
-    w = RecoveryWrapper(policy, make_rule(rule), make_trigger(config.trigger), config.recovery)
+    bound = {"policy": policy, "suite": instance.get("suite")}
+    w = RecoveryWrapper(policy, make_rule(rule, **bound), make_trigger(config.trigger, **bound), config.recovery)
     return {**run_recovery_episode(env, w, instance, seed=config.seed), "rule": rule}
 
 
 def _branched(env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, want_context: bool) -> list[dict]:
     seed = config.seed
     t0 = time.perf_counter()
-    w0 = RecoveryWrapper(policy, NoFix(), make_trigger(config.trigger), config.recovery)
+    bound = {"policy": policy, "suite": instance.get("suite")}
+    w0 = RecoveryWrapper(policy, NoFix(), make_trigger(config.trigger, **bound), config.recovery)
     obs, info = reset_episode(env, w0, instance, seed)
     obs, info, ended, ok, err, prefix = _run_to_end(env, w0, obs, info, stop_at_trigger=True)
     prefix_seconds = time.perf_counter() - t0
@@ -244,7 +246,7 @@ def _branched(env: Any, policy: ForesightPolicy, instance: dict, config: EvalCon
         if r == ORACLE:
             rows.append(_oracle_row(env, w0, instance, config, branch, cache, obs_f, info_f, want_context, common))
         else:
-            run, reused = branch(make_rule(r))
+            run, reused = branch(make_rule(r, **bound))
             rows.append(_row(instance, r, seed, run, reused=reused, **common))
         if first_new:  # the prefix's steps and time are counted once, on the first row
             rows[-1]["new_sim_steps"] += prefix

@@ -157,7 +157,8 @@ def write_qualitative(
                 }
                 strip_ep = None
                 for r in shown:
-                    w = RecoveryWrapper(policy, make_rule(r), make_trigger(cfg.trigger))
+                    bound = {"policy": policy, "suite": s}
+                    w = RecoveryWrapper(policy, make_rule(r, **bound), make_trigger(cfg.trigger, **bound))
                     ep = record_episode(env, w, inst, cfg.seed)
                     mp4 = qdir / f"{inst['id']}_{r}.mp4"
                     imageio.mimsave(mp4, ep["frames"], fps=20, macro_block_size=1)

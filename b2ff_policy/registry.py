@@ -1,10 +1,29 @@
-"""Lookup by name for the registries (rules, triggers, policies): an unknown name raises with the closest match."""
+"""Lookup by name for the registries (rules, triggers, policies): an unknown name raises with the closest match.
+
+Rules and triggers that need the run's policy or suite (the learned selector, a calibrated trigger)
+implement ``Binds``: ``make_rule(name, policy=..., suite=...)`` calls their ``bind`` once, when the run
+creates them; nothing reaches them through globals or guessed paths.
+"""
 
 from __future__ import annotations
 
 import difflib
 from collections.abc import Iterable
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
+
+
+@runtime_checkable
+class Binds(Protocol):
+    """A rule or trigger that needs the run's policy and suite: ``bind`` is called once, at creation."""
+
+    def bind(self, *, policy: Any, suite: str | None) -> None: ...
+
+
+def bind(obj: Any, policy: Any = None, suite: str | None = None) -> Any:
+    """``obj.bind(policy=, suite=)`` if ``obj`` is ``Binds`` and a policy is given; returns ``obj``."""
+    if policy is not None and isinstance(obj, Binds):
+        obj.bind(policy=policy, suite=suite)
+    return obj
 
 
 def unknown_name_error(kind: str, name: str, known: Iterable[str], extra: str = "") -> ValueError:

@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from b2ff_policy.bank import Candidate
 from b2ff_policy.protocol import ForesightPolicy, JittersMilestones, Milestone, Observation
-from b2ff_policy.registry import create
+from b2ff_policy.registry import bind, create
 
 
 @dataclasses.dataclass
@@ -196,6 +196,7 @@ RULES: dict[str, Any] = {
 }
 
 
-def make_rule(name: str, **kwargs: Any) -> SelectionRule:
-    """A registered rule by name (``RULES``); unknown names raise with the closest match."""
-    return create("selection rule", RULES, name, **kwargs)
+def make_rule(name: str, *, policy: Any = None, suite: str | None = None, **kwargs: Any) -> SelectionRule:
+    """A registered rule by name (``RULES``); unknown names raise with the closest match. A rule that
+    needs the run's policy or suite (``registry.Binds``) is bound to them here."""
+    return bind(create("selection rule", RULES, name, **kwargs), policy, suite)

@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Any, Protocol
 
 from b2ff_policy.protocol import Observation
-from b2ff_policy.registry import create
+from b2ff_policy.registry import bind, create
 
 
 class Trigger(Protocol):
@@ -63,6 +63,7 @@ class DelayedTrigger:
 TRIGGERS: dict[str, Any] = {"controlled": ControlledTrigger, "delayed": DelayedTrigger}
 
 
-def make_trigger(name: str, **kwargs: Any) -> Trigger:
-    """A registered trigger by name (``TRIGGERS``); unknown names raise with the closest match."""
-    return create("trigger", TRIGGERS, name, **kwargs)
+def make_trigger(name: str, *, policy: Any = None, suite: str | None = None, **kwargs: Any) -> Trigger:
+    """A registered trigger by name (``TRIGGERS``); unknown names raise with the closest match. A trigger
+    that needs the run's policy or suite (``registry.Binds``, e.g. a calibrated one) is bound here."""
+    return bind(create("trigger", TRIGGERS, name, **kwargs), policy, suite)

@@ -215,6 +215,25 @@ def test_invalid_actions_and_standard_env_failure_raise(cached_env):
         std.reset(options={"task_id": TASK, "failure": {"type": "object_xy"}})
 
 
+def test_gym_make_env_survives_a_failed_first_reset():
+    """Issue 17: a reset that raises as the first call used to leave gymnasium's passive checker without
+    data, and a later good step died with "cannot unpack non-iterable NoneType". The ids are registered
+    with the passive checker off (the env validates its own inputs; test_checkers runs the full checker)."""
+    env = gym.make("B2FFLibero-Object-Inject-v0", obs_mode="state", task_id=0, action_chunk=10)
+    try:
+        with pytest.raises(ValueError, match="failure"):
+            env.reset(seed=0, options={"failure": {"type": "no_such_failure"}})
+        obs, info = env.reset(seed=0)
+        with pytest.raises(ValueError, match="NaN"):
+            env.step(np.full((10, 7), np.nan, np.float32))
+        with pytest.raises(ValueError, match=r"\(10, 7\)"):
+            env.step(np.zeros((3, 7), np.float32))
+        obs, reward, term, trunc, info = env.step(np.zeros((10, 7), np.float32))
+        assert info["episode_sim_steps"] == 10 and obs["state"].shape == (16,)
+    finally:
+        env.close()
+
+
 def test_snapshot_restore_bitwise_over_branches(cached_env, tree_equal):
     env = cached_env(GOAL_INJECT, action_chunk=5, render_mode="rgb_array")
     env.reset(seed=4, options={"task_id": TASK, "failure": {"type": "object_laydown", "step": 18}})

@@ -143,3 +143,77 @@ def fake_job(job):
     if fail_on in ids:
         raise RuntimeError(f"killed at {fail_on}")
     return [{"instance": i, "rule": "r", "seed": 0, "success": i % 2 == 0} for i in ids]
+
+
+def make_fake(suite: str, noise: float = 0.0, deterministic: bool = True):
+    """A policy factory as a ``module:factory`` spec names it (``fake_policies:make_fake,noise=0.0``)."""
+    p = DeterministicFake() if deterministic and noise == 0.0 else FakeForesightPolicy(noise=noise)
+    p.suite = suite
+    return p
+
+
+class TaskRecorder(DeterministicFake):
+    """Records the ``task`` each reset receives (the new optional keyword)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.tasks = []
+
+    def reset(self, instruction, *, seed=None, task=None):
+        super().reset(instruction, seed=seed)
+        self.tasks.append(task)
+
+
+class DictPayload(DeterministicFake):
+    """Milestones with a dict payload (discrete codes + a continuous part)."""
+
+    def _wrap(self, m):
+        return Milestone(payload={"codes": np.round(m.payload * 10).astype(np.int16), "x": m.payload}, index=m.index)
+
+    def milestone_from_obs(self, obs):
+        return self._wrap(super().milestone_from_obs(obs))
+
+    def imagine(self, milestone):
+        return self._wrap(super().imagine(Milestone(milestone.payload["x"], index=milestone.index)))
+
+    def act(self, obs, milestone):
+        return super().act(obs, Milestone(milestone.payload["x"]))
+
+    def predict(self, obs):
+        v = self.imagine(self.milestone_from_obs(obs))
+        return Milestone(v.payload), self.act(obs, v)
+
+    def encode(self, x):
+        return super().encode(Milestone(x.payload["x"]) if isinstance(x, Milestone) else x)
+
+
+class DictMilestones(DictPayload):
+    """A dict payload and the policy's own jitter (continuous part only)."""
+
+    jittered = 0
+
+    def jitter_milestone(self, milestone, rng, sigma, reference):
+        DictMilestones.jittered += 1
+        x = milestone.payload["x"] + rng.normal(0, sigma, 4).astype(np.float32)
+        return Milestone(payload={"codes": milestone.payload["codes"], "x": x})
+
+
+class NotAPolicy:
+    chunk_length = 5
+
+    def __init__(self, suite: str) -> None:
+        self.suite = suite
+
+
+class GymWrapped:
+    """Like gymnasium's OrderEnforcing around an env: forwards reset/step, not snapshot/restore."""
+
+    def __init__(self, env) -> None:
+        self.env = env
+        self.unwrapped = env.unwrapped
+
+    def reset(self, **kw):
+        return self.env.reset(**kw)
+
+    def step(self, a):
+        return self.env.step(a)
