@@ -11,8 +11,12 @@ instances per suite with a shipped checkpoint) and keeps its rows, less timings,
 ``compare`` runs the same board with the current code and compares row by row on the keys the
 baseline has (timings and the policy's identity, which a refactor may rename, left out). Rules named
 in ``--expect-changed`` may differ (a defect fix that is meant to change them); every other row must be
-equal. Prints and appends the verdict to ``benchmarks/results/board_regression.md``; exits 1 when a row
-that should be equal differs or is missing.
+equal in its outcome. Two keys are bookkeeping of shared-prefix branching, not outcomes: which rule's
+row first ran a shared candidate branch (``reused``) and so counts its steps (``new_sim_steps``); when
+an expected change moves a rule onto another candidate, other rules' bookkeeping moves with it, and
+such rows are counted apart (``bookkeeping only``). ``--no-run`` compares the rows of the last run.
+Prints and appends the verdict to ``benchmarks/results/board_regression.md``; exits 1 when a row that
+should be equal differs or is missing.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ RESULTS = Path("benchmarks/results")
 BASELINE = RESULTS / "board_regression_baseline.jsonl"
 # identity of the policy (a path before issue 17, a spec after) and how it was fingerprinted
 _IGNORED = ("policy", "policy_sha", "policy_fingerprint")
+_BOOKKEEPING = ("reused", "new_sim_steps")
 
 
 def _strip(row: dict) -> dict:
@@ -84,9 +89,16 @@ def record(args: argparse.Namespace) -> int:
 def compare(args: argparse.Namespace) -> int:
     lines = [json.loads(x) for x in BASELINE.read_text().splitlines() if x.strip()]
     meta, base = lines[0]["_meta"], {_key(r): r for r in lines[1:]}
-    rows, _ = _board(args.out / "current", meta["n"], args.workers, args.code)
+    cur_dir = args.out / "current"
+    if args.no_run:  # the rows and the commit of the last run
+        rows = [json.loads(x) for x in (cur_dir / "episodes.jsonl").read_text().splitlines() if x.strip()]
+        commit = (cur_dir / "commit.txt").read_text().strip() if (cur_dir / "commit.txt").exists() else "?"
+    else:
+        commit = _commit(args.code or Path.cwd())
+        rows, _ = _board(cur_dir, meta["n"], args.workers, args.code)
+        (cur_dir / "commit.txt").write_text(commit + "\n")
     now = {_key(r): _strip(r) for r in rows}
-    same, changed, missing = Counter(), Counter(), Counter()
+    same, changed, missing, books = Counter(), Counter(), Counter(), Counter()
     examples: list[str] = []
     for k, b in base.items():
         rule = k[1]
@@ -95,7 +107,9 @@ def compare(args: argparse.Namespace) -> int:
             continue
         cur = now[k]
         diff = sorted(f for f in b if cur.get(f) != b[f])
-        if diff:
+        if diff and set(diff) <= set(_BOOKKEEPING) and rule not in args.expect_changed:
+            books[rule] += 1
+        elif diff:
             changed[rule] += 1
             if rule not in args.expect_changed and len(examples) < 5:
                 examples.append(f"{k}: {', '.join(diff)}")
@@ -104,14 +118,13 @@ def compare(args: argparse.Namespace) -> int:
     bad = sum(v for r, v in changed.items() if r not in args.expect_changed) + sum(missing.values())
     rules = list(dict.fromkeys(k[1] for k in base))
     out = [
-        f"- baseline: {len(base)} rows of `{meta['command']}` at {meta['commit']}; "
-        f"now at {_commit(args.code or Path.cwd())}",
+        f"- baseline: {len(base)} rows of `{meta['command']}` at {meta['commit']}; now at {commit}",
         "",
-        "| rule | equal | changed | missing | change expected |",
-        "|---|---|---|---|---|",
+        "| rule | equal | bookkeeping only | changed | missing | change expected |",
+        "|---|---|---|---|---|---|",
     ]
     out += [
-        f"| {r} | {same[r]} | {changed[r]} | {missing[r]} | {'yes' if r in args.expect_changed else 'no'} |"
+        f"| {r} | {same[r]} | {books[r]} | {changed[r]} | {missing[r]} | {'yes' if r in args.expect_changed else 'no'} |"  # noqa: E501
         for r in rules
     ]
     out += ["", "**verdict: " + ("every row that should be equal is equal**" if not bad else f"{bad} rows differ**")]
@@ -132,6 +145,7 @@ def main() -> None:
         s.add_argument("--out", type=Path, default=Path("runs/bench/board_regression").resolve())
     sub.choices["record"].add_argument("--n", type=int, default=6, help="test instances per suite")
     sub.choices["compare"].add_argument("--expect-changed", nargs="*", default=[], help="rules allowed to differ")
+    sub.choices["compare"].add_argument("--no-run", action="store_true", help="compare the last run's rows")
     args = p.parse_args()
     sys.exit(record(args) if args.cmd == "record" else compare(args))
 
