@@ -305,11 +305,16 @@ def oracle_context(ctx: Any, labels: list[bool], steps: list[int]) -> dict[str, 
         "candidate_sim_steps": np.asarray(steps, np.int64),
         "candidate_offsets": np.asarray([c.offset for c in ctx.candidates], np.int64),
         "candidate_indices": np.asarray([c.index for c in ctx.candidates], np.int64),
-        "candidate_payloads": np.stack([np.asarray(c.milestone.payload) for c in ctx.candidates]),
         "candidate_encodings": ctx.encodings(),
         "obs_encoding": np.asarray(pol.encode(ctx.obs), np.float32),
         "history_encodings": np.stack([np.asarray(pol.encode(o), np.float32) for o in ctx.history]),
     }
+    payloads = [c.milestone.payload for c in ctx.candidates]
+    if isinstance(payloads[0], dict):  # a dict payload: one array per field (candidate_payloads/<field>)
+        for k in payloads[0]:
+            out[f"candidate_payloads/{k}"] = np.stack([np.asarray(p[k]) for p in payloads])
+    else:
+        out["candidate_payloads"] = np.stack([np.asarray(p) for p in payloads])
     for k, v in ctx.obs.items():
         out[f"obs/{k}"] = np.asarray(v)
         out[f"history/{k}"] = np.stack([np.asarray(o[k]) for o in ctx.history])

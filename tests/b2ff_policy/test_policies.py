@@ -268,3 +268,14 @@ def test_the_fake_env_implements_the_declared_snapshot_protocol():
 
     env = _env()
     assert isinstance(env, Snapshotable) and find_snapshotable(GymWrapped(env)) is env
+
+
+def test_oracle_context_stores_dict_payloads_field_by_field(tmp_path):
+    from b2ff_policy import oracle_data
+
+    rows = run_instance(_env(), DictMilestones(), fake_instance(), EvalConfig(rules=("oracle",)), want_context=True)
+    ctx = rows[0]["_context"]
+    assert ctx["candidate_payloads/codes"].dtype == np.int16 and ctx["candidate_payloads/x"].shape == (5, 4)
+    oracle_data.write_sample(tmp_path / "o.hdf5", "fake-000", 0, ctx, {"policy": "p"})  # HDF5 takes it
+    (s,) = oracle_data.load_oracle_dataset(tmp_path / "o.hdf5")
+    assert np.array_equal(s["candidate_payloads/x"], ctx["candidate_payloads/x"])
