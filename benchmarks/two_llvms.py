@@ -61,6 +61,9 @@ def main() -> None:
     lines += ["| case | expected | exit status | seconds | verdict |", "|---|---|---|---|---|"]
     ok = True
     for name, (code, extra, want) in CASES.items():
+        if not has_triton and name == "mesa-then-triton":
+            lines.append(f"| {name} | n/a: no triton to import | | | skipped |")
+            continue
         rc, sec = _run(code, extra)
         if not has_triton:
             good, want = rc == 0, "ok (no triton)"
