@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from b2ff_gym.snapshot import find_snapshotable
-from b2ff_policy.protocol import ForesightPolicy, Observation, TaskInfo, capabilities
+from b2ff_policy.protocol import ForesightPolicy, Observation, TaskInfo, capabilities, check_observations
 from b2ff_policy.recovery import RecoveryConfig, RecoveryWrapper
 from b2ff_policy.rollout import bad_chunk, check_chunk_length
 from b2ff_policy.rules import ChosenCandidate, NoFix, make_rule
@@ -165,6 +165,7 @@ def run_instance(
         if r != ORACLE:
             make_rule(r)  # unknown names fail before any episode runs
     check_chunk_length(env, policy)
+    check_observations(policy, env)
     branched, _ = branching_mode(policy, env, config.branching)
     if ORACLE in rules:
         find_snapshotable(env)  # the oracle branches from the failure snapshot: say so before running

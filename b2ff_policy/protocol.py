@@ -182,7 +182,8 @@ class Deterministic(Protocol):
 @runtime_checkable
 class DeclaresObservations(Protocol):
     """``obs_mode``: the env observation mode the policy reads (``state``, ``rgb`` or ``rgb+state``);
-    undeclared: ``state``. Image modes render a frame at each decision point only."""
+    undeclared: ``state``. Image modes render a frame at each decision point only. Optionally
+    ``obs_keys``: the observation keys it reads, checked against the env's observation space."""
 
     obs_mode: str
 
@@ -244,6 +245,23 @@ def capabilities(policy: Any) -> Capabilities:
         renders_milestones=isinstance(policy, RendersMilestones),
         accepts_task=accepts_task(policy),
     )
+
+
+def check_observations(policy: Any, env: Any) -> None:
+    """A clear error, before anything runs, when ``env`` (possibly gym-wrapped) does not observe the keys
+    the policy declares in ``obs_keys``; envs without a dict observation space are not checked."""
+    keys = getattr(policy, "obs_keys", None)
+    space = getattr(env, "observation_space", None)
+    have = getattr(space, "spaces", None)
+    if not keys or not isinstance(have, dict):
+        return
+    missing = [k for k in keys if k not in have]
+    if missing:
+        mode = capabilities(policy).obs_mode
+        raise ValueError(
+            f"{type(policy).__name__} reads {', '.join(missing)}, which the env does not observe "
+            f"(it has {', '.join(have)}): make the env with obs_mode={mode!r}"
+        )
 
 
 def accepts_task(policy: Any) -> bool:

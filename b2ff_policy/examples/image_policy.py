@@ -79,7 +79,8 @@ class ToyImageVLA:
 class ImageForesightAdapter:
     """``ForesightPolicy`` over a ``ToyImageVLA`` (swap in your model's calls)."""
 
-    obs_mode = "rgb"  # reads obs["agentview_image"] only
+    obs_mode = "rgb"  # the env renders its cameras at each decision point
+    obs_keys = (CAMERA,)  # reads the agent-view image only
     deterministic = True  # no sampling state: every call is a pure function of its inputs
 
     def __init__(self, model: ToyImageVLA, suite: str | None = None) -> None:

@@ -110,6 +110,23 @@ def test_uninjected_instances_leave_the_rates_and_the_pairs(tmp_path):
     assert "2 instance(s) not injected" in md and "`x-2`, `x-5`" in md
 
 
+def test_report_says_when_a_suite_ran_unbranched(tmp_path):
+    cfg = LeaderboardConfig(out=tmp_path, suites=("Object",))
+    insts = {"Object": [_inst(0, "gripper_xy")]}
+    why = "unbranched: the policy does not declare deterministic = True; every rule ran from reset"
+    row = {"instance": "x-0", "rule": "no-fix", "type": "gripper_xy", "success": True, "injected": True}
+    sm = report(
+        cfg,
+        ["Object"],
+        {"Object": "p"},
+        insts,
+        ("no-fix",),
+        {("p", "x-0", "no-fix", 0): {**row, "branching": why, "sim_steps": 9}},
+    )
+    assert sm["branching"] == {"Object": [why]}
+    assert f"- Object: {why}." in (tmp_path / "leaderboard.md").read_text()
+
+
 @pytest.mark.slow
 @pytest.mark.ci_slow
 def test_real_short_leaderboard_run_and_resume(tmp_path):

@@ -279,3 +279,16 @@ def test_oracle_context_stores_dict_payloads_field_by_field(tmp_path):
     oracle_data.write_sample(tmp_path / "o.hdf5", "fake-000", 0, ctx, {"policy": "p"})  # HDF5 takes it
     (s,) = oracle_data.load_oracle_dataset(tmp_path / "o.hdf5")
     assert np.array_equal(s["candidate_payloads/x"], ctx["candidate_payloads/x"])
+
+
+def test_declared_observation_keys_are_checked_against_the_env():
+    import gymnasium as gym
+
+    env = _env()
+    env.observation_space = gym.spaces.Dict({"state": gym.spaces.Box(-1, 1, (16,))})
+    p = DeterministicFake()
+    p.obs_keys = ("state",)
+    run_instance(env, p, fake_instance(), EvalConfig(rules=("no-fix",)))  # has what it reads
+    p.obs_keys, p.obs_mode = ("agentview_image",), "rgb"
+    with pytest.raises(ValueError, match="reads agentview_image, which the env does not observe .* obs_mode='rgb'"):
+        run_instance(env, p, fake_instance(), EvalConfig(rules=("no-fix",)))
