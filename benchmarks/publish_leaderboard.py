@@ -19,6 +19,25 @@ import sys
 from pathlib import Path
 
 
+def _label_mix(out: Path, suites: list[str], split: str) -> list[str]:
+    """The oracle dataset's label mix per suite: only mixed contexts carry a selection signal."""
+    from b2ff_policy.oracle_data import label_mix, load_oracle_dataset
+
+    rows = []
+    for s in suites:
+        path = out / f"oracle_{s}_{split}.hdf5"
+        if path.exists():
+            mix = label_mix(load_oracle_dataset(path))
+            rows.append(f"| {s} | {sum(mix.values())} | " + " | ".join(str(mix.get(k, 0)) for k in _MIX) + " |")
+    if not rows:
+        return []
+    head = ["", "Oracle label mix (contexts where the trigger fired):", ""]
+    return head + ["| suite | contexts | " + " | ".join(_MIX) + " |", "|---|---|---|---|---|", *rows]
+
+
+_MIX = ("all-fail", "all-success", "mixed")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("out", type=Path, help="the leaderboard's --out directory")
@@ -40,11 +59,18 @@ def main() -> None:
             row.append(cell + (f" p={t['p']:.3f} (+{t['rule_only']}/−{t['no_fix_only']})" if t else ""))
         row.append(f"{100 * cells[r]['avg']['rate']:.1f}")
         lines.append("| " + " | ".join(row) + " |")
+    lines += _label_mix(args.out, suites, sm["config"]["split"])
+    st = sm["sim_steps"]
+    lines += [
+        "",
+        f"Shared-prefix branching executed {st['executed']:,} sim steps for episodes that would take "
+        f"{st['independent']:,} run independently ({100 * st['saved_fraction']:.1f}% saved).",
+    ]
     md = (args.out / "leaderboard.md").read_text().replace("\n# ", "\n### ").lstrip("# ")
     stamp = datetime.datetime.now().strftime("%Y-%m-%d %H:%M")
     text = (
-        f"\n## {stamp}: `{args.out}`, published at git {commit}\n\nAll per suite (rated instances), p: exact McNemar vs "
-        f"no-fix:\n\n" + "\n".join(lines) + f"\n\n### {md}"
+        f"\n## {stamp}: `{args.out}`, published at git {commit}\n\n"
+        "All per suite (rated instances), p: exact McNemar vs no-fix:\n\n" + "\n".join(lines) + f"\n\n### {md}"
     )
     dest = Path("benchmarks/results") / f"{args.name}.md"
     dest.parent.mkdir(parents=True, exist_ok=True)
