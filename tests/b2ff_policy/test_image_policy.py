@@ -1,6 +1,6 @@
 """The example image-reading foresight policy (``b2ff_policy.examples.image_policy``): it conforms, and
 ``--policy b2ff_policy.examples.image_policy:make_policy`` runs a real leaderboard instance on rgb
-observations; the env that ``gym.make`` returns gives the same rows."""
+observations, branched; the env that ``gym.make`` returns, unbranched, gives the same rows."""
 
 from __future__ import annotations
 
@@ -43,14 +43,16 @@ def test_example_image_policy_on_a_real_leaderboard_instance(tmp_path):
     assert rows["no-fix"]["policy_fingerprint"]["policy"] == "toy-image-vla"
     assert all(r["branched"] and r["error"] is None for r in rows.values())  # deterministic: branched
     assert rows["no-fix"]["injected"] and len(rows[ORACLE]["labels"]) == len(rows[ORACLE]["candidate_indices"])
-    # the env gym.make returns (OrderEnforcing around it), made as the leaderboard makes it
+    # the env gym.make returns (OrderEnforcing around it), with the leaderboard's obs_mode and chunk
     from b2ff_gym.instances import load_instances
     from b2ff_policy.leaderboard import balanced
 
     inst = balanced(load_instances("Object", "test"), 1)[0]
     env = gym.make("B2FFLibero-Object-Inject-v0", obs_mode="rgb", action_chunk=10)
     try:
-        again = run_instance(env, make_policy("Object"), inst, EvalConfig(rules=("no-fix", "random")))
+        # unbranched: each rule from reset, so the leaderboard's branched image rows are checked too
+        cfg_off = EvalConfig(rules=("no-fix", "random"), branching="off")
+        again = run_instance(env, make_policy("Object"), inst, cfg_off)
     finally:
         env.close()
     for r in again:
