@@ -163,7 +163,7 @@ def _worker(job: _Job) -> list[dict]:
     from b2ff_policy.policies import fingerprint, make_policy
     from b2ff_policy.protocol import capabilities
 
-    _one_torch_thread()
+    one_torch_thread()
     spec = PolicySpec.parse(job.policy)
     label = spec.label(job.suite)
     policy = make_policy(spec, job.suite)
@@ -182,13 +182,19 @@ def _worker(job: _Job) -> list[dict]:
     return rows
 
 
-def _one_torch_thread() -> None:
-    """Workers share the cores: one intra-op thread each (where torch is installed)."""
+def one_torch_thread() -> int | None:
+    """One intra-op torch thread (where torch is installed); returns the count before, or None.
+
+    Workers share the cores, and the thread count changes a network's float results in their last bits
+    (the reduction order), which can change an episode: every run that must reproduce a row (workers,
+    the qualitative replays) runs with one thread."""
     try:
         import torch
     except ImportError:
-        return
+        return None
+    before = torch.get_num_threads()
     torch.set_num_threads(1)
+    return before
 
 
 def _oracle_path(cfg: LeaderboardConfig, suite: str) -> Path:
