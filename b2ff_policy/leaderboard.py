@@ -28,11 +28,13 @@ Writes into ``--out`` (default ``runs/leaderboard``):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import time
 from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -180,6 +182,19 @@ def _worker(job: _Job) -> list[dict]:
     finally:
         env.close()
     return rows
+
+
+@contextlib.contextmanager
+def single_torch_thread() -> Iterator[None]:
+    """``one_torch_thread`` for a block (or, as a decorator, a call), then the count before it."""
+    before = one_torch_thread()
+    try:
+        yield
+    finally:
+        if before is not None:
+            import torch
+
+            torch.set_num_threads(before)
 
 
 def one_torch_thread() -> int | None:

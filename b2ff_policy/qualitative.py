@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from b2ff_policy.harness import ORACLE, instance_options, reset_episode
+from b2ff_policy.leaderboard import single_torch_thread
 from b2ff_policy.protocol import TaskInfo, reset_policy
 
 BAR = {"joint": (40, 170, 60), "action-only": (240, 140, 20)}
@@ -110,6 +111,7 @@ def _filmstrip(env, policy, inst, cfg, done, label, summary, rules, ep, shown_ru
     )
 
 
+@single_torch_thread()  # as in the workers: the replays must reproduce their rows
 def write_qualitative(
     cfg: Any,
     suites: list[str],
@@ -121,34 +123,6 @@ def write_qualitative(
 ) -> list[dict[str, Any]]:
     """Filmstrip + MP4s for ``cfg.qualitative`` instances per suite; returns their index for the report."""
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from b2ff_policy.leaderboard import one_torch_thread
-
-    qdir = cfg.out / "qualitative"
-    qdir.mkdir(parents=True, exist_ok=True)
-    out: list[dict[str, Any]] = []
-    threads = one_torch_thread()  # as in the workers: the replays must reproduce their rows
-    try:
-        _write_suites(cfg, suites, labels, insts, rules, done, summary, qdir, out)
-    finally:
-        if threads is not None:
-            import torch
-
-            torch.set_num_threads(threads)
-    return out
-
-
-def _write_suites(
-    cfg: Any,
-    suites: list[str],
-    labels: dict[str, str],
-    insts: dict[str, list[dict]],
-    rules: tuple[str, ...],
-    done: dict,
-    summary: dict,
-    qdir: Any,
-    out: list[dict[str, Any]],
-) -> None:
-    """The filmstrips and MP4s of every suite, appended to ``out``."""
     import imageio.v2 as imageio
 
     from b2ff_gym.env import B2FFLiberoEnv
@@ -158,6 +132,9 @@ def _write_suites(
     from b2ff_policy.rules import make_rule
     from b2ff_policy.triggers import make_trigger
 
+    qdir = cfg.out / "qualitative"
+    qdir.mkdir(parents=True, exist_ok=True)
+    out: list[dict[str, Any]] = []
     for s in suites:
         policy = make_policy(cfg.policy, s)
         oracle_rows = {i["id"]: done.get((labels[s], i["id"], ORACLE, cfg.seed)) for i in insts[s]}
@@ -206,3 +183,4 @@ def _write_suites(
                 out.append(entry)
         finally:
             env.close()
+    return out
