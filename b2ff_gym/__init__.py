@@ -17,6 +17,21 @@ from b2ff_gym._llvm import load_triton_first  # noqa: E402
 
 load_triton_first()  # before mujoco loads Mesa's LLVM (see _llvm.py)
 
+
+def _quiet_robosuite_macros() -> None:
+    """Drop robosuite's three "No private macro file" warnings, printed on every import of robosuite
+    (its defaults are what LIBERO runs with); its other log records pass."""
+    import logging
+
+    def keep(record: logging.LogRecord) -> bool:
+        msg = str(record.msg)
+        return not ("private macro file" in msg or "scripts/setup_macros.py" in msg)
+
+    logging.getLogger("robosuite_logs").addFilter(keep)
+
+
+_quiet_robosuite_macros()
+
 from gymnasium.envs.registration import register, registry  # noqa: E402
 
 from b2ff_gym.failures import FAILURE_BINS, FAILURE_TYPES  # noqa: E402

@@ -1,13 +1,23 @@
-"""The ``b2ff`` command line (subcommands generated from frozen config dataclasses by tyro)."""
+"""The ``b2ff`` command line: one table of ``{name: (Config, "module:function")}``, subcommands generated
+from the frozen config dataclasses by tyro, named presets with ``--preset NAME``.
+
+The functions are imported only when their command runs, so ``b2ff demo`` needs neither torch nor the
+method's modules; ``b2ff_policy.cli`` adds the method's commands to this table.
+"""
 
 from __future__ import annotations
 
+import difflib
+import importlib
 import json
+import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import tyro
 
-from b2ff_gym.demo import DemoConfig, run_demo
+from b2ff_gym.demo import DemoConfig
 from b2ff_gym.demos import CollectConfig, RenderConfig
 from b2ff_gym.recoverability import LabelConfig
 
@@ -26,41 +36,64 @@ def make_instances(cfg: MakeInstancesConfig) -> None:
         print(f"wrote {path}")
 
 
-COMMANDS: dict[str, type] = {
-    "demo": DemoConfig,
-    "make-instances": MakeInstancesConfig,
-    "collect-demos": CollectConfig,
-    "render-demos": RenderConfig,
-    "label-instances": LabelConfig,
+def label_and_print(cfg: LabelConfig) -> None:
+    from b2ff_gym.recoverability import label_instances
+
+    print(json.dumps(label_instances(cfg), indent=1))
+
+
+Command = tuple[type, str]  # (frozen config dataclass, "module:function" that runs it)
+
+COMMANDS: dict[str, Command] = {
+    "demo": (DemoConfig, "b2ff_gym.demo:run_demo"),
+    "make-instances": (MakeInstancesConfig, "b2ff_gym.cli:make_instances"),
+    "collect-demos": (CollectConfig, "b2ff_gym.demos:collect_demos"),
+    "render-demos": (RenderConfig, "b2ff_gym.demos:render_demos"),
+    "label-instances": (LabelConfig, "b2ff_gym.cli:label_and_print"),
 }
+PRESETS: dict[str, dict[str, Any]] = {}  # command -> preset name -> config instance (flags override it)
 
 
-def dispatch(cmd: object) -> bool:
-    """Run a parsed b2ff_gym command; False if ``cmd`` is not one of ``COMMANDS``."""
-    if isinstance(cmd, DemoConfig):
-        run_demo(cmd)
-    elif isinstance(cmd, MakeInstancesConfig):
-        make_instances(cmd)
-    elif isinstance(cmd, CollectConfig):
-        from b2ff_gym.demos import collect_demos
-
-        collect_demos(cmd)
-    elif isinstance(cmd, LabelConfig):
-        from b2ff_gym.recoverability import label_instances
-
-        print(json.dumps(label_instances(cmd), indent=1))
-    elif isinstance(cmd, RenderConfig):
-        from b2ff_gym.demos import render_demos
-
-        render_demos(cmd)
-    else:
-        return False
-    return True
+def _function(target: str) -> Any:
+    module, _, name = target.partition(":")
+    return getattr(importlib.import_module(module), name)
 
 
-def main() -> None:
+def _split_preset(argv: list[str], commands: dict[str, Command], presets: dict[str, dict[str, Any]]) -> tuple:
+    """(argv without ``--preset NAME``, {command: its default config}): the named preset of the command in
+    argv becomes that command's defaults, which its other flags override."""
+    defaults: dict[str, Any] = {name: cls for name, (cls, _) in commands.items()}
+    for i, a in enumerate(argv):
+        if a != "--preset" and not a.startswith("--preset="):
+            continue
+        value, drop = (argv[i + 1] if i + 1 < len(argv) else "", 2) if a == "--preset" else (a.partition("=")[2], 1)
+        cmd = next((x for x in argv[:i] if x in commands), "")
+        known = presets.get(cmd, {})
+        if value not in known:
+            close = difflib.get_close_matches(value, list(known), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise SystemExit(f"b2ff {cmd}: preset {value!r} is not one of {', '.join(known) or 'none'}{hint}")
+        defaults[cmd] = known[value]
+        return argv[:i] + argv[i + drop :], defaults
+    return argv, defaults
+
+
+def run_cli(
+    commands: dict[str, Command],
+    presets: dict[str, dict[str, Any]],
+    argv: Sequence[str] | None = None,
+    prog: str = "b2ff",
+) -> Any:
+    """Parse ``argv`` into one command's config (a preset as its defaults, if named) and run it."""
+    args, defaults = _split_preset(list(sys.argv[1:] if argv is None else argv), commands, presets)
+    cfg = tyro.extras.subcommand_cli_from_dict(defaults, prog=prog, args=args)
+    by_type = {cls: target for cls, target in commands.values()}
+    return _function(by_type[type(cfg)])(cfg)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
     """The benchmark's commands only (``b2ff_policy.cli`` adds the method's; it is the ``b2ff`` script)."""
-    dispatch(tyro.extras.subcommand_cli_from_dict(COMMANDS, prog="b2ff"))
+    run_cli(COMMANDS, PRESETS, argv)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import multiprocessing as mp
 import os
 import time
 from pathlib import Path
@@ -30,6 +29,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from b2ff_gym.jobs import JobPool, run_jobs
 from b2ff_gym.suites import get_suite, num_tasks, task_meta
 
 
@@ -293,6 +293,10 @@ def _round_jobs(cfg: CollectConfig, suite: str, tasks: list[int]) -> list[dict[s
     return jobs
 
 
+def _outcomes(summaries: list[dict[str, Any]]) -> dict[str, int]:
+    return {"ok": sum(x["success"] for x in summaries), "failed": sum(not x["success"] for x in summaries)}
+
+
 def collect_demos(cfg: CollectConfig) -> list[Path]:
     """Collect (resumably, in parallel) and build ``<out>/<suite>.hdf5`` per suite."""
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -303,21 +307,10 @@ def collect_demos(cfg: CollectConfig) -> list[Path]:
         for t in tasks:
             task_meta(suite, t)  # validates
         t_start = time.perf_counter()
-        pool = None  # spawned on the first round with work, then kept for every later round
-        try:
+        with JobPool(cfg.workers) as pool:  # spawned on the first round with work, kept for the later ones
             while jobs := _round_jobs(cfg, suite, tasks):  # one round per pass, until no task needs more
-                pool = pool or mp.get_context("spawn").Pool(max(1, cfg.workers))
-                bar = tqdm(total=sum(len(j["attempts"]) for j in jobs), desc=f"collect {suite}", unit="ep")
-                ok = fail = 0
-                for summaries in pool.imap_unordered(_collect_job, jobs):
-                    ok += sum(x["success"] for x in summaries)
-                    fail += sum(not x["success"] for x in summaries)
-                    bar.update(len(summaries))
-                    bar.set_postfix(ok=ok, failed=fail)
-                bar.close()
-        finally:
-            if pool is not None:
-                pool.terminate()  # as the Pool context manager does on exit
+                total = sum(len(j["attempts"]) for j in jobs)
+                run_jobs(None, _collect_job, jobs, total, pool=pool, desc=f"collect {suite}", counts=_outcomes)
         path = build_suite_file(cfg, suite, tasks)
         print(f"{path}: built in {time.perf_counter() - t_start:.1f} s")
         written.append(path)

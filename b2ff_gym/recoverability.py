@@ -15,17 +15,15 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import multiprocessing as mp
-import os
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from b2ff_gym.failures import parse_failure
 from b2ff_gym.instances import INSTANCE_DIR, INSTANCE_SEED, SPLITS, TEST_POOL_FRACTION, _path, generate_instances
+from b2ff_gym.jobs import load_done, run_jobs
 from b2ff_gym.suites import SUITES, get_suite, task_meta
 
 MAX_ROUNDS = 8  # replacement candidates per slot before the slot is reported unfilled
@@ -133,13 +131,7 @@ def _work(job: tuple[str, list[dict[str, Any]]]) -> list[dict[str, Any]]:
 
 def label_instances(cfg: LabelConfig) -> dict[str, Any]:
     """Label / replace instances for the chosen suites and splits; returns acceptance statistics."""
-    cfg.cache.parent.mkdir(parents=True, exist_ok=True)
-    cache: dict[str, dict[str, Any]] = {}
-    if cfg.cache.exists():
-        for line in cfg.cache.read_text().splitlines():
-            if line.strip():
-                row = json.loads(line)
-                cache[row["key"]] = row
+    cache = load_done(cfg.cache, lambda row: row["key"])
     refresh = set()
     for item in cfg.refresh:
         name, _, task = item.partition(":")
@@ -147,6 +139,10 @@ def label_instances(cfg: LabelConfig) -> dict[str, Any]:
             raise ValueError(f"refresh entries look like 'Goal:3', got {item!r}")
         refresh.add((get_suite(name).name, int(task)))
     fresh: set[str] = set()  # keys computed in this run
+
+    def mark_fresh(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        fresh.update(r["key"] for r in rows)
+        return rows
 
     def stale(c: dict[str, Any]) -> bool:
         k = _key(c)
@@ -169,18 +165,18 @@ def label_instances(cfg: LabelConfig) -> dict[str, Any]:
                 for c in todo:
                     by_task.setdefault(c["task_id"], []).append(c)
                 jobs = [(suite, v[i : i + 8]) for v in by_task.values() for i in range(0, len(v), 8)]
-                if jobs:
-                    bar = tqdm(total=len(todo), desc=f"recoverable {suite}/{split} round {r}", unit="inst")
-                    with open(cfg.cache, "a") as f, mp.get_context("spawn").Pool(cfg.workers) as pool:
-                        for rows in pool.imap_unordered(_work, jobs):
-                            for row in rows:
-                                cache[row["key"]] = row  # a later line of the cache file wins on reload
-                                fresh.add(row["key"])
-                                f.write(json.dumps(row) + "\n")
-                            f.flush()
-                            os.fsync(f.fileno())
-                            bar.update(len(rows))
-                    bar.close()
+                run_jobs(
+                    cfg.cache,
+                    _work,
+                    jobs,
+                    len(todo),
+                    workers=cfg.workers,
+                    desc=f"recoverable {suite}/{split} round {r}",
+                    unit="inst",
+                    on_rows=mark_fresh,
+                    key=lambda row: row["key"],
+                    done=cache,  # a later line of the cache file wins on reload
+                )
                 for k, c in cands:
                     res = cache[_key(c)]
                     slot = f"{c['failure']['type']}/bin{c['failure']['bin']}"

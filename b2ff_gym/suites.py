@@ -46,9 +46,9 @@ SETTLE_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)  # openpi's LIBERO_DUMMY_AC
 
 
 def get_suite(name: str) -> SuiteSpec:
-    """Suite by our name (``Goal``) or LIBERO name (``libero_goal``); unknown names raise."""
+    """Suite by our name (``Goal``) or LIBERO name (``libero_goal``), in any case; unknown names raise."""
     for spec in SUITES.values():
-        if name in (spec.name, spec.libero_name):
+        if name.lower() in (spec.name.lower(), spec.libero_name.lower()):
             return spec
     allowed = ", ".join(f"{s.name} ({s.libero_name})" for s in SUITES.values())
     raise ValueError(f"suite {name!r} is not one of {allowed}")

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from b2ff_policy.protocol import ForesightPolicy, Milestone, Observation
+from b2ff_policy.rollout import chunk_problem
 
 
 class PolicyCheckError(AssertionError):
@@ -61,16 +62,11 @@ def _show(leaves: list[tuple[str, Any, tuple[int, ...]]]) -> str:
 
 
 def _chunk_ok(name: str, a: Any, length: int) -> np.ndarray:
-    if not isinstance(a, np.ndarray):
-        raise PolicyCheckError(f"{name} must return a numpy array, got {type(a).__name__}")
+    problem = chunk_problem(a, length)  # the episode loop's own validation (b2ff_policy.rollout)
+    if problem:
+        raise PolicyCheckError(f"{name} {problem}")
     if a.dtype != np.float32:
         raise PolicyCheckError(f"{name} must return float32 actions, got {a.dtype}")
-    if a.shape != (length, 7):
-        raise PolicyCheckError(f"{name} must return an (L, 7) = ({length}, 7) chunk, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise PolicyCheckError(f"{name} returned non-finite actions")
-    if np.any(np.abs(a) > 1.0 + 1e-6):
-        raise PolicyCheckError(f"{name} returned actions outside [-1, 1] (max |a| = {np.abs(a).max():.3g})")
     return a
 
 

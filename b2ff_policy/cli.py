@@ -1,52 +1,34 @@
-"""The ``b2ff`` command line: the benchmark's commands (``b2ff_gym.cli``) plus the method's.
+"""The ``b2ff`` command line: the benchmark's commands (``b2ff_gym.cli``) plus the method's, one table.
 
 The method's commands import torch lazily, so ``b2ff demo`` and the other benchmark commands work in
-an install without it.
+an install without it. ``b2ff leaderboard --preset full`` starts from a named preset (``PRESETS``).
 """
 
 from __future__ import annotations
 
-import tyro
+from collections.abc import Sequence
 
-from b2ff_gym.cli import COMMANDS, dispatch
+from b2ff_gym.cli import COMMANDS as GYM_COMMANDS
+from b2ff_gym.cli import PRESETS as GYM_PRESETS
+from b2ff_gym.cli import Command, run_cli
 from b2ff_policy.display import ShowBankConfig
-from b2ff_policy.leaderboard import LeaderboardConfig
+from b2ff_policy.leaderboard import LEADERBOARD_PRESETS, LeaderboardConfig
 from b2ff_policy.reference.dagger import DaggerConfig, TakeoverConfig
 from b2ff_policy.reference.train import TrainConfig
 
+COMMANDS: dict[str, Command] = {
+    **GYM_COMMANDS,
+    "train-policy": (TrainConfig, "b2ff_policy.reference.train:train_policy"),
+    "collect-takeovers": (TakeoverConfig, "b2ff_policy.reference.dagger:collect_takeovers"),
+    "dagger": (DaggerConfig, "b2ff_policy.reference.dagger:run_dagger"),
+    "show-bank": (ShowBankConfig, "b2ff_policy.display:show_bank"),
+    "leaderboard": (LeaderboardConfig, "b2ff_policy.leaderboard:run_leaderboard"),
+}
+PRESETS = {**GYM_PRESETS, "leaderboard": LEADERBOARD_PRESETS}
 
-def main() -> None:
-    commands = {
-        **COMMANDS,
-        "train-policy": TrainConfig,
-        "collect-takeovers": TakeoverConfig,
-        "dagger": DaggerConfig,
-        "show-bank": ShowBankConfig,
-        "leaderboard": LeaderboardConfig,
-    }
-    cmd = tyro.extras.subcommand_cli_from_dict(commands, prog="b2ff")
-    if dispatch(cmd):
-        return
-    if isinstance(cmd, TrainConfig):
-        from b2ff_policy.reference.train import train_policy
 
-        train_policy(cmd)
-    elif isinstance(cmd, TakeoverConfig):
-        from b2ff_policy.reference.dagger import collect_takeovers
-
-        collect_takeovers(cmd)
-    elif isinstance(cmd, DaggerConfig):
-        from b2ff_policy.reference.dagger import run_dagger
-
-        run_dagger(cmd)
-    elif isinstance(cmd, LeaderboardConfig):
-        from b2ff_policy.leaderboard import run_leaderboard
-
-        run_leaderboard(cmd)
-    elif isinstance(cmd, ShowBankConfig):
-        from b2ff_policy.display import show_bank
-
-        show_bank(cmd)
+def main(argv: Sequence[str] | None = None) -> None:
+    run_cli(COMMANDS, PRESETS, argv)
 
 
 if __name__ == "__main__":

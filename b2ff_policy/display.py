@@ -17,8 +17,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from b2ff_policy.bank import FamiliarFutureBank
+from b2ff_policy.bank import BankConfig, FamiliarFutureBank
 from b2ff_policy.protocol import ForesightPolicy, Milestone, Observation, RendersMilestones
+from b2ff_policy.rollout import EpisodeHooks
 
 CAMERA = "agentview_image"
 
@@ -121,10 +122,23 @@ class ShowBankConfig:
     task: int = 0
     init_state: int = 0  # standard LIBERO init state id
     policy: str = "reference"  # policy spec (b2ff_policy.policies), e.g. reference,checkpoint=runs/policy/{suite}
-    size: int = 12  # M: milestones
+    bank: BankConfig = BankConfig()  # M: milestones shown (--bank.size); the offsets are not used here
     executed: bool = True  # add a second row: the nominal policy's real frames at the same chunk indices
     camera_size: int = 128
     out: Path | None = None  # PNG (default: runs/show/<suite>_t<task>_i<init>_bank.png)
+
+
+class _Frames(EpisodeHooks):
+    """The agent-view frame at each of the first ``size`` decision points after o_0."""
+
+    def __init__(self, size: int, obs0: Observation) -> None:
+        self.size, self.real = size, [np.asarray(obs0[CAMERA])]
+
+    def pause(self, obs: Observation, info: dict[str, Any]) -> bool:
+        return len(self.real) > self.size
+
+    def on_decision(self, obs: Observation, info: dict[str, Any]) -> None:
+        self.real.append(np.asarray(obs[CAMERA]))
 
 
 def show_bank(cfg: ShowBankConfig) -> Path:
@@ -134,7 +148,8 @@ def show_bank(cfg: ShowBankConfig) -> Path:
     from b2ff_gym.env import B2FFLiberoEnv
     from b2ff_gym.suites import get_suite
     from b2ff_policy.policies import make_policy
-    from b2ff_policy.protocol import TaskInfo, reset_policy
+    from b2ff_policy.protocol import NominalPolicy
+    from b2ff_policy.rollout import run_episode, start_episode
 
     name = get_suite(cfg.suite).name
     policy = make_policy(cfg.policy, name)
@@ -147,19 +162,14 @@ def show_bank(cfg: ShowBankConfig) -> Path:
         camera_width=cfg.camera_size,
     )
     try:
-        obs0, info = env.reset(options={"init_state_id": cfg.init_state})
-        reset_policy(policy, info["instruction"], seed=0, task=TaskInfo.from_info(info, suite=name))
-        bank = FamiliarFutureBank.build(policy, obs0, cfg.size)
+        obs0, info = start_episode(env, policy, {"init_state_id": cfg.init_state}, seed=0)
+        bank = FamiliarFutureBank.build(policy, obs0, cfg.bank.size)
         real = None
         if cfg.executed:
             snap = env.snapshot()
-            real, obs = [np.asarray(obs0[CAMERA])], obs0
-            for _ in range(cfg.size):
-                _, chunk = policy.predict(obs)
-                obs, _, term, trunc, _ = env.step(chunk)
-                real.append(np.asarray(obs[CAMERA]))
-                if term or trunc:
-                    break
+            frames = _Frames(cfg.bank.size, obs0)
+            run_episode(env, NominalPolicy(policy), obs0, info, hooks=frames)
+            real = frames.real
             env.restore(snap)
         out = cfg.out or Path("runs/show") / f"{name}_t{cfg.task}_i{cfg.init_state}_bank.png"
         title = f"{name} task {cfg.task}, init {cfg.init_state}: {info['instruction']}"

@@ -29,25 +29,38 @@ from typing import Any
 import numpy as np
 
 from b2ff_gym.snapshot import find_snapshotable
-from b2ff_policy.protocol import ForesightPolicy, Observation, TaskInfo, capabilities, check_observations
+from b2ff_policy.protocol import ForesightPolicy, Observation, capabilities, check_observations
 from b2ff_policy.recovery import RecoveryConfig, RecoveryWrapper
-from b2ff_policy.rollout import bad_chunk, check_chunk_length
-from b2ff_policy.rules import ChosenCandidate, NoFix, make_rule
+from b2ff_policy.rollout import Episode, EpisodeHooks, check_chunk_length, run_episode, start_episode
+from b2ff_policy.rules import NoFix, SelectionRule, make_rule
 from b2ff_policy.triggers import make_trigger
 
-ORACLE = "oracle"  # the candidate oracle's rule name (offline: it needs the env's snapshot)
 BRANCHING = ("auto", "on", "off")
 
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    """What one harness run compares."""
+    """What one harness run compares, and under which recovery protocol."""
 
-    rules: tuple[str, ...] = ("no-fix", "replan", "fixed-current", "random", "visual-nearest", ORACLE)
+    rules: tuple[str, ...] = ()  # registered rule names (rules.RULES); empty: every one, the oracle last
     trigger: str = "controlled"  # registered trigger name (triggers.TRIGGERS)
     recovery: RecoveryConfig = RecoveryConfig()  # M, Delta, W, history (paper Sec. 4.1)
-    seed: int = 0
-    branching: str = "auto"  # auto: on for a deterministic policy | on | off
+    seed: int = 0  # the policy's seed and, with the instance id, the rules' rng (rule_seed)
+    branching: str = "auto"  # shared-prefix branching: auto (on for a deterministic policy) | on | off
+
+    def rule_names(self) -> tuple[str, ...]:
+        from b2ff_policy.rules import RULES
+
+        return tuple(self.rules) or tuple(RULES)
+
+    def validate(self) -> None:
+        """Unknown names and values raise here, before any episode runs."""
+        if self.branching not in BRANCHING:
+            raise ValueError(f"branching {self.branching!r} is not one of {', '.join(BRANCHING)}")
+        for r in self.rule_names():
+            make_rule(r)
+        make_trigger(self.trigger)
+        self.recovery.validate()
 
 
 @dataclasses.dataclass
@@ -63,22 +76,38 @@ class _Run:
     seconds: float
 
 
-def _run_to_end(
-    env: Any, w: RecoveryWrapper, obs: Observation, info: dict[str, Any], *, stop_at_trigger: bool
-) -> tuple:
-    """Step ``w`` from (obs, info) until the episode ends (or, with ``stop_at_trigger``, until the
-    trigger would fire). Returns (obs, info, ended, success, error, new_steps)."""
-    start = int(info.get("episode_sim_steps", 0))
-    term = trunc = False
-    while not (term or trunc):
-        if stop_at_trigger and w.would_trigger(obs, info):
-            return obs, info, False, False, None, int(info.get("episode_sim_steps", 0)) - start
-        a = w.step(obs, info)
-        bad = bad_chunk(a, w.chunk_length)
-        if bad:
-            return obs, info, True, False, bad, int(info.get("episode_sim_steps", 0)) - start
-        obs, _, term, trunc, info = env.step(a)
-    return obs, info, True, bool(term), None, int(info.get("episode_sim_steps", 0)) - start
+class _PauseAtTrigger(EpisodeHooks):
+    """Stops the shared prefix at the decision point where the trigger would fire."""
+
+    def __init__(self, w: RecoveryWrapper) -> None:
+        self.w = w
+
+    def pause(self, obs: Observation, info: dict[str, Any]) -> bool:
+        return self.w.would_trigger(obs, info)
+
+
+class _SharedBranch(EpisodeHooks):
+    """Cuts a branch after its first chunk when a branch holding the same candidate already ran."""
+
+    def __init__(self, w: RecoveryWrapper, cache: dict[int, _Run]) -> None:
+        self.w, self.cache, self.key, self.first = w, cache, None, True
+
+    def on_chunk(self, chunk: Any, obs: Observation, info: dict[str, Any]) -> bool:
+        if not self.first:
+            return False
+        self.first = False
+        self.key = _held_candidate(self.w)
+        return self.key is not None and self.key in self.cache
+
+
+def _held_candidate(w: RecoveryWrapper) -> int | None:
+    """The position in C_f of the candidate ``w``'s rule holds for the whole window, if it does."""
+    sel = w.selection
+    return sel.candidate if (sel is not None and w.rule.holds_selection) else None
+
+
+def _run(ep: Episode, w: RecoveryWrapper, t0: float) -> _Run:
+    return _Run(ep.success, ep.sim_steps, ep.new_sim_steps, ep.info, w, ep.error, time.perf_counter() - t0)
 
 
 def _row(instance: dict[str, Any], rule: str, seed: int, run: _Run, **extra: Any) -> dict[str, Any]:
@@ -125,10 +154,7 @@ def rule_seed(seed: int, instance_id: str) -> int:
 
 def reset_episode(env: Any, w: RecoveryWrapper, instance: dict[str, Any], seed: int) -> tuple[Observation, dict]:
     """Reset ``env`` to ``instance`` and ``w`` for it (policy seed, task metadata, the rules' rng)."""
-    obs, info = env.reset(seed=seed, options=instance_options(instance))
-    task = TaskInfo.from_info(info, suite=instance.get("suite"))
-    w.reset(info["instruction"], seed=seed, task=task, rule_seed=rule_seed(seed, instance["id"]))
-    return obs, info
+    return start_episode(env, w, instance_options(instance), seed=seed, rule_seed=rule_seed(seed, instance["id"]))
 
 
 def branching_mode(policy: ForesightPolicy, env: Any, branching: str) -> tuple[bool, str]:
@@ -157,138 +183,116 @@ def run_instance(
 ) -> list[dict[str, Any]]:
     """One row per rule of ``config.rules`` for one instance (env made with ``inject=True, action_chunk=L``).
 
-    With ``want_context`` the oracle's row carries ``"_context"``: the recovery context and labels as
-    arrays (``oracle_context``), for the caller to store; it is not JSON.
+    With ``want_context`` the row of a rule that needs the snapshot (the candidate oracle) carries
+    ``"_context"``: the recovery context and labels as arrays (``oracle_context``), for the caller to
+    store; it is not JSON.
     """
-    rules = list(config.rules)
-    for r in rules:
-        if r != ORACLE:
-            make_rule(r)  # unknown names fail before any episode runs
+    bound = {"policy": policy, "suite": instance.get("suite")}
+    rules = {r: make_rule(r, **bound) for r in config.rule_names()}  # unknown names fail before any episode
     check_chunk_length(env, policy)
     check_observations(policy, env)
     branched, _ = branching_mode(policy, env, config.branching)
-    if ORACLE in rules:
+    offline = [r for r, rule in rules.items() if getattr(rule, "needs_snapshot", False)]
+    if offline:
         find_snapshotable(env)  # the oracle branches from the failure snapshot: say so before running
     if not branched:
-        rows = [_unbranched(env, policy, instance, config, r) for r in rules if r != ORACLE]
-        if ORACLE in rules:  # the oracle branches from the failure snapshot in any case
-            rows += _branched(env, policy, instance, dataclasses.replace(config, rules=(ORACLE,)), want_context)
+        rows = [_unbranched(env, policy, instance, config, r, bound) for r in rules if r not in offline]
+        if offline:  # the oracle branches from the failure snapshot in any case
+            rows += _branched(env, policy, instance, config, {r: rules[r] for r in offline}, want_context)
         order = {r: i for i, r in enumerate(rules)}
         return sorted(rows, key=lambda row: order[row["rule"]])
-    return _branched(env, policy, instance, config, want_context)
+    return _branched(env, policy, instance, config, rules, want_context)
 
 
 def run_recovery_episode(env: Any, wrapper: RecoveryWrapper, instance: dict[str, Any], *, seed: int = 0) -> dict:
     """One instance, start to end, with an already-built wrapper (no branching); one row."""
     t0 = time.perf_counter()
     obs, info = reset_episode(env, wrapper, instance, seed)
-    obs, info, _, ok, err, steps = _run_to_end(env, wrapper, obs, info, stop_at_trigger=False)
-    run = _Run(ok, int(info.get("episode_sim_steps", 0)), steps, info, wrapper, err, time.perf_counter() - t0)
+    run = _run(run_episode(env, wrapper, obs, info), wrapper, t0)
     return _row(instance, wrapper.rule.name, seed, run, branched=False, prefix_sim_steps=0, reused=False)
 
 
-def _unbranched(env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, rule: str) -> dict:
-    bound = {"policy": policy, "suite": instance.get("suite")}
+def _unbranched(env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, rule: str, bound: dict) -> dict:
     w = RecoveryWrapper(policy, make_rule(rule, **bound), make_trigger(config.trigger, **bound), config.recovery)
     return {**run_recovery_episode(env, w, instance, seed=config.seed), "rule": rule}
 
 
-def _branched(env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, want_context: bool) -> list[dict]:
+def _branched(
+    env: Any,
+    policy: ForesightPolicy,
+    instance: dict,
+    config: EvalConfig,
+    rules: dict[str, SelectionRule],
+    want_context: bool,
+) -> list[dict]:
     seed = config.seed
     t0 = time.perf_counter()
     bound = {"policy": policy, "suite": instance.get("suite")}
     w0 = RecoveryWrapper(policy, NoFix(), make_trigger(config.trigger, **bound), config.recovery)
     obs, info = reset_episode(env, w0, instance, seed)
-    obs, info, ended, ok, err, prefix = _run_to_end(env, w0, obs, info, stop_at_trigger=True)
-    prefix_seconds = time.perf_counter() - t0
+    pre = run_episode(env, w0, obs, info, hooks=_PauseAtTrigger(w0))
+    prefix, prefix_seconds = pre.new_sim_steps, time.perf_counter() - t0
     common = {"branched": True, "prefix_sim_steps": prefix}
-    if ended:  # the episode ended before the trigger fired: every rule's episode is this one
-        run = _Run(ok, int(info.get("episode_sim_steps", 0)), prefix, info, w0, err, prefix_seconds)
-        rows = []
-        for i, r in enumerate(config.rules):
+    if not pre.paused:  # the episode ended before the trigger fired: every rule's episode is this one
+        run = _run(pre, w0, t0)
+        run.seconds = prefix_seconds
+        out = []
+        for i, (r, rule) in enumerate(rules.items()):
             row = _row(instance, r, seed, dataclasses.replace(run, new_sim_steps=prefix if i == 0 else 0), **common)
-            rows.append({**row, "reused": i > 0, "labels": [] if r == ORACLE else None})
-        return rows
+            out.append({**row, "reused": i > 0, "labels": [] if getattr(rule, "needs_snapshot", False) else None})
+        return out
     senv = find_snapshotable(env)
     snap = senv.snapshot()
-    obs_f, info_f = copy.deepcopy(obs), copy.deepcopy(info)
+    obs_f, info_f = copy.deepcopy(pre.obs), copy.deepcopy(pre.info)
     cache: dict[int, _Run] = {}  # candidate position in C_f -> its branch
 
-    def branch(rule: Any) -> tuple[_Run, bool]:
+    def branch(rule: SelectionRule) -> tuple[_Run, bool]:
+        """``rule``'s episode from the failure state (its first step enters recovery: the rule selects)."""
         t1 = time.perf_counter()
         senv.restore(snap)
         w = w0.fork(rule)
-        a = w.step(copy.deepcopy(obs_f), copy.deepcopy(info_f))  # enters recovery: the rule selects
-        sel = w.selection
-        key = sel.candidate if (sel is not None and w.rule.holds_selection) else None
-        if key is not None and key in cache:
-            hit = cache[key]
-            w.record.modes = list(hit.wrapper.record.modes)  # the same episode as the cached branch
+        hook = _SharedBranch(w, cache)
+        ep = run_episode(env, w, copy.deepcopy(obs_f), copy.deepcopy(info_f), hooks=hook)
+        if ep.cut:  # the same episode as the cached branch
+            hit = cache[hook.key]  # type: ignore[index]
+            w.record.modes = list(hit.wrapper.record.modes)
             return dataclasses.replace(hit, wrapper=w, new_sim_steps=0, seconds=time.perf_counter() - t1), True
-        bad = bad_chunk(a, w.chunk_length)
-        if bad:
-            run = _Run(False, int(info_f.get("episode_sim_steps", 0)), 0, info_f, w, bad, time.perf_counter() - t1)
-        else:
-            o, _, term, trunc, inf = env.step(a)
-            start = int(info_f.get("episode_sim_steps", 0))
-            if term or trunc:
-                ok2, err2 = bool(term), None
-            else:
-                o, inf, _, ok2, err2, _ = _run_to_end(env, w, o, inf, stop_at_trigger=False)
-            steps = int(inf.get("episode_sim_steps", 0))
-            run = _Run(ok2, steps, steps - start, inf, w, err2, time.perf_counter() - t1)
+        key = hook.key if not hook.first else _held_candidate(w)  # first chunk invalid: selected all the same
+        run = _run(ep, w, t1)
         if key is not None:
             cache[key] = run
         return run, False
 
     rows: list[dict[str, Any]] = []
-    first_new = True
-    for r in config.rules:
-        if r == ORACLE:
-            rows.append(_oracle_row(env, w0, instance, config, branch, cache, obs_f, info_f, want_context, common))
+    for r, rule in rules.items():
+        if getattr(rule, "needs_snapshot", False):
+            rows.append(_offline_row(instance, r, rule, config, branch, want_context, common))
         else:
-            run, reused = branch(make_rule(r, **bound))
+            run, reused = branch(rule)
             rows.append(_row(instance, r, seed, run, reused=reused, **common))
-        if first_new:  # the prefix's steps and time are counted once, on the first row
+        if len(rows) == 1:  # the prefix's steps and time are counted once, on the first row
             rows[-1]["new_sim_steps"] += prefix
             rows[-1]["seconds"] = round(rows[-1]["seconds"] + prefix_seconds, 3)
-            first_new = False
     return rows
 
 
-def _oracle_row(
-    env: Any,
-    w0: RecoveryWrapper,
-    instance: dict,
-    config: EvalConfig,
-    branch: Any,
-    cache: dict[int, _Run],
-    obs_f: Observation,
-    info_f: dict,
-    want_context: bool,
-    common: dict,
+def _offline_row(
+    instance: dict, name: str, rule: Any, config: EvalConfig, branch: Any, want_context: bool, common: dict
 ) -> dict[str, Any]:
-    """Candidate oracle (App. F): every candidate of C_f for W action-only chunks, then nominal to the
-    end; succeeds if any candidate does. Per-candidate labels in ``labels`` (C_f order)."""
+    """A rule that needs the snapshot (the candidate oracle, App. F): one branch per candidate of C_f
+    (``rule.branches``), combined by ``rule.outcome``. Per-candidate labels in ``labels`` (C_f order)."""
     t0 = time.perf_counter()
-    first, _ = branch(ChosenCandidate(0))
+    first_rule, *_ = rule.branches(1)
+    first, _ = branch(first_rule)
     ctx = first.wrapper.ctx
     assert ctx is not None
-    n = len(ctx.candidates)
-    runs = [first] + [branch(ChosenCandidate(i))[0] for i in range(1, n)]
+    runs = [first] + [branch(b)[0] for b in rule.branches(len(ctx.candidates))[1:]]
     labels = [r.success and r.error is None for r in runs]
-    best = labels.index(True) if any(labels) else 0
-    win = runs[best]
+    success, shown = rule.outcome(labels)
     new = sum(r.new_sim_steps for r in runs)
-    row = _row(
-        instance,
-        ORACLE,
-        config.seed,
-        dataclasses.replace(win, new_sim_steps=new, seconds=time.perf_counter() - t0),
-        reused=False,
-        **common,
-    )
-    row["success"] = any(labels)
+    run = dataclasses.replace(runs[shown], new_sim_steps=new, seconds=time.perf_counter() - t0)
+    row = _row(instance, name, config.seed, run, reused=False, **common)
+    row["success"] = success
     row["labels"] = labels
     row["candidate_sim_steps"] = [r.sim_steps for r in runs]
     if want_context:

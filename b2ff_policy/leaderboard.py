@@ -36,13 +36,15 @@ import time
 from collections import defaultdict
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+import tyro
 
-from b2ff_policy.harness import BRANCHING, ORACLE, EvalConfig
+from b2ff_gym.jobs import BACKENDS, load_done, run_jobs
+from b2ff_policy.harness import EvalConfig
 from b2ff_policy.policies import PolicySpec, resolve_factory
-from b2ff_policy.runner import BACKENDS, load_done, run_jobs
+from b2ff_policy.rules import is_deployable
 
 TYPES = ("gripper_xy", "object_xy", "object_laydown")
 TYPE_SHORT = {"gripper_xy": "Grip.", "object_xy": "Obj.", "object_laydown": "Lay."}
@@ -50,7 +52,12 @@ TYPE_SHORT = {"gripper_xy": "Grip.", "object_xy": "Obj.", "object_laydown": "Lay
 
 @dataclasses.dataclass(frozen=True)
 class LeaderboardConfig:
-    """Compare selection rules on held-out failure instances."""
+    """Compare selection rules on held-out failure instances.
+
+    Presets: --preset quick (the default), full (every test instance, no videos), regression (6 per
+    suite, no videos). The recovery protocol (paper Sec. 4.1) is set with --recovery.bank.size (M),
+    --recovery.bank.offsets (Delta), --recovery.window (W) and --recovery.history (|H_f|).
+    """
 
     # default: every suite with a shipped checkpoint for the reference policy, else all four
     suites: tuple[str, ...] = ()
@@ -61,33 +68,30 @@ class LeaderboardConfig:
     # instances per suite, balanced over failure types; 0: the whole split (150 on test);
     # None: quick, 12 in all split over the suites
     n: int | None = None
-    rules: tuple[str, ...] = ()  # default: every registered rule, then the oracle
-    trigger: str = "controlled"
-    seed: int = 0
-    branching: str = "auto"  # shared-prefix branching: auto (deterministic policies) | on | off
-    workers: int = 2
+    eval: Annotated[EvalConfig, tyro.conf.arg(name="")] = EvalConfig()  # rules, trigger, seed, M, Delta, W
+    workers: int = 2  # processes, one env each
     backend: str = "process"  # process | ray
     qualitative: int = 1  # instances per suite shown as a bank filmstrip + MP4s (0: none)
     out: Path = Path("runs/leaderboard")
 
     def validate(self) -> None:
-        from b2ff_policy.rules import make_rule
-        from b2ff_policy.triggers import make_trigger
-
         if self.backend not in BACKENDS:
             raise ValueError(f"backend {self.backend!r} is not one of {', '.join(BACKENDS)}")
-        if self.branching not in BRANCHING:
-            raise ValueError(f"branching {self.branching!r} is not one of {', '.join(BRANCHING)}")
         if self.n is not None and self.n < 0:
             raise ValueError(f"n must be >= 0, not {self.n}")
-        for r in self.rules:
-            if r != ORACLE:
-                make_rule(r)
-        make_trigger(self.trigger)
+        self.eval.validate()
         resolve_factory(PolicySpec.parse(self.policy).target)
 
 
 QUICK_TOTAL = 12  # the README main job: about 9 min on 2 cores with four suites
+
+# ``b2ff leaderboard --preset NAME`` (other flags override the preset's values)
+LEADERBOARD_PRESETS: dict[str, LeaderboardConfig] = {
+    "quick": LeaderboardConfig(),  # the README main job: 12 test instances over the suites, 1 video per suite
+    "full": LeaderboardConfig(n=0, qualitative=0),  # every recoverable test instance (598 over four suites)
+    # the fixed quick board of benchmarks/board_regression.py: 6 instances per suite, no videos
+    "regression": LeaderboardConfig(n=6, qualitative=0),
+}
 
 
 def per_suite_n(n: int | None, n_suites: int) -> int:
@@ -97,12 +101,6 @@ def per_suite_n(n: int | None, n_suites: int) -> int:
         return n
     rounds = max(1, QUICK_TOTAL // (len(TYPES) * max(1, n_suites)))
     return rounds * len(TYPES)
-
-
-def default_rules() -> tuple[str, ...]:
-    from b2ff_policy.rules import RULES
-
-    return (*RULES, ORACLE)
 
 
 def balanced(insts: list[dict[str, Any]], n: int) -> list[dict[str, Any]]:
@@ -224,7 +222,8 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     from b2ff_policy import oracle_data
 
     cfg.validate()
-    rules = tuple(cfg.rules) or default_rules()
+    rules = cfg.eval.rule_names()
+    seed = cfg.eval.seed
     spec = PolicySpec.parse(cfg.policy)
     suites = [get_suite(s).name for s in cfg.suites] or default_suites(spec)
     if not suites:
@@ -232,7 +231,8 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     labels = {s: spec.label(s) for s in suites}  # the policy's name in the rows
     n = per_suite_n(cfg.n, len(suites))
     insts = {s: balanced(load_instances(s, cfg.split), n) for s in suites}
-    ecfg = EvalConfig(rules=rules, trigger=cfg.trigger, seed=cfg.seed, branching=cfg.branching)
+    ecfg = dataclasses.replace(cfg.eval, rules=rules)
+    offline = [r for r in rules if not is_deployable(r)]  # the oracle: its labels are stored as HDF5
     cfg.out.mkdir(parents=True, exist_ok=True)
     path = cfg.out / "episodes.jsonl"
     done = load_done(path, _key)
@@ -244,20 +244,21 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     for s in suites:
         items = []
         for inst in sorted(insts[s], key=lambda i: (i["task_id"], i["id"])):
-            todo = tuple(r for r in rules if (labels[s], inst["id"], r, cfg.seed) not in done)
-            orow = done.get((labels[s], inst["id"], ORACLE, cfg.seed))
-            if (
-                ORACLE in rules
-                and orow is not None
-                and orow.get("labels")  # no labels: the episode ended before the trigger, no sample
-                and not oracle_data.has_sample(_oracle_path(cfg, s), inst["id"], cfg.seed)
-            ):
-                todo = (*todo, ORACLE)  # its dataset sample is missing: rerun it
+            todo = tuple(r for r in rules if (labels[s], inst["id"], r, seed) not in done)
+            for r in offline:
+                orow = done.get((labels[s], inst["id"], r, seed))
+                if (
+                    orow is not None
+                    and orow.get("labels")  # no labels: the episode ended before the trigger, no sample
+                    and not oracle_data.has_sample(_oracle_path(cfg, s), inst["id"], seed)
+                    and r not in todo
+                ):
+                    todo = (*todo, r)  # its dataset sample is missing: rerun it
             if todo:
                 items.append((inst, todo))
         per_job = max(1, min(6, -(-len(items) // max(1, cfg.workers))))
         jobs += [
-            _Job(s, cfg.policy, items[k : k + per_job], ecfg, ORACLE in rules) for k in range(0, len(items), per_job)
+            _Job(s, cfg.policy, items[k : k + per_job], ecfg, bool(offline)) for k in range(0, len(items), per_job)
         ]
     total = sum(len(j.items) for j in jobs)
     meta_by_id = {i["id"]: i for s in suites for i in insts[s]}
@@ -364,7 +365,7 @@ def report(
     uninjected: dict[str, list[str]] = {}
     branching: dict[str, list[str]] = {}
     for s in suites:
-        got = {(i["id"], r): done.get((labels[s], i["id"], r, cfg.seed)) for i in insts[s] for r in rules}
+        got = {(i["id"], r): done.get((labels[s], i["id"], r, cfg.eval.seed)) for i in insts[s] for r in rules}
         missing += sum(v is None for v in got.values())
         uninjected[s] = [
             i["id"] for i in insts[s] if any(got[(i["id"], r)] and not got[(i["id"], r)]["injected"] for r in rules)
@@ -374,7 +375,8 @@ def report(
             if x is not None:
                 steps["executed"] += int(x.get("new_sim_steps", x["sim_steps"]))
                 steps["independent"] += (
-                    sum(x.get("candidate_sim_steps") or []) if x["rule"] == ORACLE else int(x["sim_steps"])
+                    # a rule run offline (the oracle) ran every candidate
+                    sum(x.get("candidate_sim_steps") or []) if not is_deployable(x["rule"]) else int(x["sim_steps"])
                 )
         rated = [i for i in insts[s] if i["id"] not in set(uninjected[s])]
         for r in rules:
@@ -439,7 +441,7 @@ def _pct(c: dict[str, Any], ci: bool = False) -> str:
 def _write_markdown(cfg: LeaderboardConfig, sm: dict[str, Any]) -> None:
     suites, rules, cells = sm["suites"], sm["rules"], sm["cells"]
     lines = [
-        f"# B2FF leaderboard — `{cfg.split}` split, seed {cfg.seed}",
+        f"# B2FF leaderboard — `{cfg.split}` split, seed {cfg.eval.seed}",
         "",
         "Success (%) per suite and failure type (Grip. = gripper XY offset, Obj. = object XY shift, Lay. = object",
         "laydown); *All* with its Wilson 95% interval. *p*: exact McNemar test against `no-fix` on the paired",
@@ -464,13 +466,19 @@ def _write_markdown(cfg: LeaderboardConfig, sm: dict[str, Any]) -> None:
             lines.append(f"- {s}: {'; '.join(sm['branching'][s])}.")
     if lines[-1] != "":
         lines.append("")
+    lines += ["| rule | " + " | ".join(suites) + " | Avg |", "|" + "---|" * (len(suites) + 2)]
+    for r in rules:  # the compact table: All with its interval per suite, and the average
+        name = r if is_deployable(r) else f"**{r}**"
+        cols = [_pct(cells[r][f"{s}/all"], ci=True) for s in suites]
+        lines.append(f"| {name} | " + " | ".join(cols) + f" | {100 * cells[r]['avg']['rate']:.1f} |")
+    lines += ["", "Per failure type, with McNemar against `no-fix` (+rule only / −no-fix only):", ""]
     head = ["rule"]
     for s in suites:
         head += [f"{s} All", *(f"{s} {TYPE_SHORT[t]}" for t in TYPES), f"{s} p"]
     head.append("Avg")
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rules:
-        row = [f"**{r}**" if r == ORACLE else r]
+        row = [r if is_deployable(r) else f"**{r}**"]
         for s in suites:
             row.append(_pct(cells[r][f"{s}/all"], ci=True))
             row += [_pct(cells[r][f"{s}/{t}"]) for t in TYPES]
@@ -524,7 +532,8 @@ def _plot(cfg: LeaderboardConfig, sm: dict[str, Any]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    suites, rules = sm["suites"], [r for r in sm["rules"] if r != ORACLE]
+    suites, rules = sm["suites"], [r for r in sm["rules"] if is_deployable(r)]
+    bounds = [r for r in sm["rules"] if not is_deployable(r)]
     fig, axes = plt.subplots(
         1, len(suites), figsize=(1.2 + 0.55 * len(rules) * len(TYPES) / 2 * len(suites), 3.2), squeeze=False
     )
@@ -535,10 +544,10 @@ def _plot(cfg: LeaderboardConfig, sm: dict[str, Any]) -> None:
             xs = np.arange(len(TYPES)) + (j - (len(rules) - 1) / 2) * width
             ys = [100 * sm["cells"][r][f"{s}/{t}"]["rate"] for t in TYPES]
             ax.bar(xs, ys, width, label=r, color=cmap(j % 10))
-        if ORACLE in sm["rules"]:
+        for b in bounds:
             for i, t in enumerate(TYPES):
-                y = 100 * sm["cells"][ORACLE][f"{s}/{t}"]["rate"]
-                ax.hlines(y, i - 0.45, i + 0.45, colors="k", linestyles="dashed", label="oracle" if i == 0 else None)
+                y = 100 * sm["cells"][b][f"{s}/{t}"]["rate"]
+                ax.hlines(y, i - 0.45, i + 0.45, colors="k", linestyles="dashed", label=b if i == 0 else None)
         ax.set_xticks(np.arange(len(TYPES)), [TYPE_SHORT[t] for t in TYPES])
         ax.set_ylim(0, 100)
         ax.set_title(f"{s} ({sm['instances'][s]} instances)", fontsize=9)

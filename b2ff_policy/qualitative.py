@@ -14,9 +14,11 @@ from typing import Any
 
 import numpy as np
 
-from b2ff_policy.harness import ORACLE, instance_options, reset_episode
+from b2ff_policy.harness import instance_options, reset_episode
 from b2ff_policy.leaderboard import single_torch_thread
-from b2ff_policy.protocol import TaskInfo, reset_policy
+from b2ff_policy.protocol import Observation
+from b2ff_policy.rollout import EpisodeHooks, check_chunk_length, run_episode, start_episode
+from b2ff_policy.rules import is_deployable
 
 BAR = {"joint": (40, 170, 60), "action-only": (240, 140, 20)}
 
@@ -32,40 +34,51 @@ def _pick_instances(insts: list[dict], rows: dict[str, dict], k: int) -> list[di
     return (mixed + rest)[:k]
 
 
+def _labelling_rule(rules: tuple[str, ...]) -> str | None:
+    """The first rule run offline from the snapshot (the candidate oracle): its rows carry per-candidate labels."""
+    return next((r for r in rules if not is_deployable(r)), None)
+
+
 def _best_rule(summary: dict[str, Any], suite: str, rules: tuple[str, ...]) -> str | None:
-    cands = [r for r in rules if r not in (ORACLE, "no-fix")]
+    cands = [r for r in rules if r != "no-fix" and is_deployable(r)]
     if not cands:
         return None
     return max(cands, key=lambda r: summary["cells"][r][f"{suite}/all"]["rate"])
 
 
+class _Frames(EpisodeHooks):
+    """Every env step's frame with the mode bar, and the frame at each decision point."""
+
+    def __init__(self, env: Any, wrapper: Any) -> None:
+        self.env, self.wrapper = env, wrapper
+        self.frames: list[np.ndarray] = []
+        self.decisions = [env.render()]
+
+    def on_step(self, obs: Observation, info: dict[str, Any]) -> None:
+        img = np.array(self.env.render())
+        rec = self.wrapper.record
+        color = BAR[rec.modes[-1]]
+        if rec.modes[-1] == "joint" and (info.get("failure") or {}).get("injected") and not rec.recoveries:
+            color = (220, 40, 40)
+        img[: max(2, img.shape[0] // 32)] = color
+        self.frames.append(img)
+
+    def on_decision(self, obs: Observation, info: dict[str, Any]) -> None:
+        self.decisions.append(np.array(self.env.render()))
+
+
 def record_episode(env: Any, wrapper: Any, instance: dict[str, Any], seed: int) -> dict[str, Any]:
-    """Replay one wrapped episode step by step (``env`` made with ``action_chunk=None`` and
+    """Replay one wrapped episode action by action (``env`` made with ``action_chunk=None`` and
     ``render_mode="rgb_array"``); frames with the mode bar, decision-point frames, outcome."""
+    check_chunk_length(env, wrapper, per_action=True)
     obs, info = reset_episode(env, wrapper, instance, seed)  # as the harness does: same seeds, same rows
-    frames, decisions = [], [env.render()]
-    term = trunc = False
-    while not (term or trunc):
-        a = wrapper.step(obs, info)
-        if not isinstance(a, np.ndarray) or a.shape != (wrapper.chunk_length, 7) or not np.all(np.isfinite(a)):
-            break
-        mode = wrapper.record.modes[-1]
-        for k in range(wrapper.chunk_length):
-            obs, _, term, trunc, info = env.step(a[k])
-            img = np.array(env.render())
-            color = BAR[mode]
-            if mode == "joint" and (info.get("failure") or {}).get("injected") and not wrapper.record.recoveries:
-                color = (220, 40, 40)
-            img[: max(2, img.shape[0] // 32)] = color
-            frames.append(img)
-            if term or trunc:
-                break
-        decisions.append(np.array(env.render()))
+    hooks = _Frames(env, wrapper)
+    ep = run_episode(env, wrapper, obs, info, hooks=hooks, per_action=True)
     return {
-        "frames": frames,
-        "decisions": decisions,
-        "success": bool(term),
-        "sim_steps": int(info.get("episode_sim_steps", 0)),
+        "frames": hooks.frames,
+        "decisions": hooks.decisions,
+        "success": ep.success,
+        "sim_steps": ep.sim_steps,
         "record": wrapper.record,
     }
 
@@ -74,19 +87,21 @@ def _filmstrip(env, policy, inst, cfg, done, label, summary, rules, ep, shown_ru
     """The bank imagined from o_0 (rebuilt: it depends on o_0 only), C_f framed (green: the oracle's
     successful candidates, blue: failing ones), the best bank rule's choice boxed red; below, the frames
     the video's rule reached at each decision point."""
-    from b2ff_policy.bank import BankConfig, FamiliarFutureBank
+    from b2ff_policy.bank import FamiliarFutureBank
     from b2ff_policy.display import bank_filmstrip
 
-    obs0, info = env.reset(seed=cfg.seed, options=instance_options(inst))
-    reset_policy(policy, info["instruction"], seed=cfg.seed, task=TaskInfo.from_info(info, suite=inst["suite"]))
-    bank = FamiliarFutureBank.build(policy, obs0, BankConfig().size)
-    row = lambda r: done.get((label, inst["id"], r, cfg.seed))  # noqa: E731
+    obs0, _ = start_episode(env, policy, instance_options(inst), seed=cfg.eval.seed)
+    bank = FamiliarFutureBank.build(policy, obs0, cfg.eval.recovery.bank.size)
+    row = lambda r: done.get((label, inst["id"], r, cfg.eval.seed))  # noqa: E731
     anyrow = next((row(r) for r in rules if row(r) and row(r).get("candidate_indices")), None)
     cands = list(anyrow["candidate_indices"]) if anyrow else []
     if cands:
         bank.extend_to(max(cands))
-    labels = (row(ORACLE) or {}).get("labels") or []
-    bank_rules = [r for r in rules if r not in (ORACLE, "no-fix") and row(r) and row(r).get("chosen_index") is not None]
+    oracle = _labelling_rule(rules)
+    labels = ((row(oracle) if oracle else None) or {}).get("labels") or []
+    bank_rules = [
+        r for r in rules if r != "no-fix" and is_deployable(r) and row(r) and row(r).get("chosen_index") is not None
+    ]
     suite = inst["suite"]
     best = max(bank_rules, key=lambda r: summary["cells"][r][f"{suite}/all"]["rate"]) if bank_rules else None
     chosen = row(best)["chosen_index"] if best else None
@@ -137,7 +152,8 @@ def write_qualitative(
     out: list[dict[str, Any]] = []
     for s in suites:
         policy = make_policy(cfg.policy, s)
-        oracle_rows = {i["id"]: done.get((labels[s], i["id"], ORACLE, cfg.seed)) for i in insts[s]}
+        oracle = _labelling_rule(rules)
+        oracle_rows = {i["id"]: done.get((labels[s], i["id"], oracle, cfg.eval.seed)) for i in insts[s]}
         best = _best_rule(summary, s, rules)
         shown = [r for r in ("no-fix", best) if r is not None and r in rules]
         if not shown:
@@ -160,11 +176,12 @@ def write_qualitative(
                 strip_ep = None
                 for r in shown:
                     bound = {"policy": policy, "suite": s}
-                    w = RecoveryWrapper(policy, make_rule(r, **bound), make_trigger(cfg.trigger, **bound))
-                    ep = record_episode(env, w, inst, cfg.seed)
+                    trigger = make_trigger(cfg.eval.trigger, **bound)
+                    w = RecoveryWrapper(policy, make_rule(r, **bound), trigger, cfg.eval.recovery)
+                    ep = record_episode(env, w, inst, cfg.eval.seed)
                     mp4 = qdir / f"{inst['id']}_{r}.mp4"
                     imageio.mimsave(mp4, ep["frames"], fps=20, macro_block_size=1)
-                    row = done.get((labels[s], inst["id"], r, cfg.seed))
+                    row = done.get((labels[s], inst["id"], r, cfg.eval.seed))
                     same = row is not None and row["success"] == ep["success"] and row["sim_steps"] == ep["sim_steps"]
                     entry["videos"].append(
                         {

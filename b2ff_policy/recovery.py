@@ -38,6 +38,12 @@ class RecoveryConfig:
     history: int = 4  # |H_f|: observations kept at decision points
     retrigger: bool = False  # may a later trigger start another window? (off = the paper's protocol)
 
+    def validate(self) -> None:
+        if self.window < 1 or self.history < 1:
+            raise ValueError(f"window and history must be >= 1, got {self.window}, {self.history}")
+        if self.bank.size < 1 or not self.bank.offsets:
+            raise ValueError(f"the bank needs M >= 1 and at least one offset, got {self.bank}")
+
 
 @dataclasses.dataclass
 class EpisodeRecord:
@@ -66,8 +72,7 @@ class RecoveryWrapper:
     ) -> None:
         self.policy, self.rule, self.trigger = policy, rule, trigger
         self.config = config or RecoveryConfig()
-        if self.config.window < 1 or self.config.history < 1:
-            raise ValueError(f"window and history must be >= 1, got {self.config.window}, {self.config.history}")
+        self.config.validate()
         self.chunk_length = policy.chunk_length
         self.record = EpisodeRecord()
         self._reset_state(seed=None)

@@ -1,8 +1,10 @@
 """Recovery-time selection rules (paper App. F, "Summary of recovery-time selection rules").
 
-Every deployable rule sees the same recovery context (o_f, H_f, C_f, encodings) and decides the visual
+Every rule sees the same recovery context (o_f, H_f, C_f, encodings) and decides the visual
 condition of the W recovery chunks; they differ only in that condition. Rules are registered objects,
-created by name (``make_rule("fixed-current")``); an unknown name raises with the closest match.
+created by name (``make_rule("fixed-current")``); an unknown name raises with the closest match. The
+candidate oracle is registered too (``oracle``): an upper bound that declares it needs the env's
+snapshot (``needs_snapshot``), so only the evaluation harness runs it.
 """
 
 from __future__ import annotations
@@ -61,6 +63,7 @@ class SelectionRule(Protocol):
 class _Rule:
     name = ""
     uses_bank = True
+    needs_snapshot = False  # True: evaluated offline by the harness from the env's snapshot (not deployable)
     # chunk_milestone returns v* unchanged for all W chunks: two such rules choosing the same candidate
     # produce the same episode (the harness reuses the candidate's branch, as the oracle runs it)
     holds_selection = True
@@ -184,6 +187,35 @@ class ChosenCandidate(_Rule):
         return Selection(ctx.candidates[i].milestone, i)
 
 
+class CandidateOracle(_Rule):
+    """Candidate oracle (App. F, upper bound): every candidate of C_f held for the W action-only chunks,
+    then nominal to the end; succeeds if any candidate does. Its per-candidate outcomes are the
+    counterfactual labels of the learned selector (App. D.3).
+
+    It needs the env's snapshot at the failure (``needs_snapshot``): the evaluation harness runs one
+    ``branches`` rule per candidate from that state and combines them with ``outcome``. It cannot run
+    online in a ``RecoveryWrapper``."""
+
+    name = "oracle"
+    needs_snapshot = True
+
+    def select(self, ctx: RecoveryContext) -> Selection:
+        raise RuntimeError(
+            "the candidate oracle cannot select online: it runs every candidate from the env's snapshot "
+            "(b2ff_policy.harness.run_instance)"
+        )
+
+    @staticmethod
+    def branches(n_candidates: int) -> list[ChosenCandidate]:
+        """One rule per candidate of C_f, in C_f order."""
+        return [ChosenCandidate(i) for i in range(n_candidates)]
+
+    @staticmethod
+    def outcome(labels: list[bool]) -> tuple[bool, int]:
+        """(success, the candidate whose episode the row reports): any success, the first successful one."""
+        return any(labels), (labels.index(True) if any(labels) else 0)
+
+
 RULES: dict[str, Any] = {
     "no-fix": NoFix,
     "replan": FailedStateReplan,
@@ -193,7 +225,18 @@ RULES: dict[str, Any] = {
     "random": RandomCandidate,
     "visual-nearest": VisualNearest,
     "jittered-nominal": JitteredNominal,
+    "oracle": CandidateOracle,  # upper bound, not deployable: last, so tables list it after the rules
 }
+
+
+def is_deployable(name: str) -> bool:
+    """Whether rule ``name`` can run online (the oracle cannot: it needs the env's snapshot)."""
+    return not getattr(make_rule(name), "needs_snapshot", False)
+
+
+def deployable_rules() -> tuple[str, ...]:
+    """The registered rules that run online, in registration order."""
+    return tuple(n for n in RULES if is_deployable(n))
 
 
 def make_rule(name: str, *, policy: Any = None, suite: str | None = None, **kwargs: Any) -> SelectionRule:

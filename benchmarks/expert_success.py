@@ -15,7 +15,8 @@ import time
 from pathlib import Path
 
 import tyro
-from _resumable import load_done, run_jobs
+
+from b2ff_gym.jobs import load_done, run_jobs
 
 
 @dataclasses.dataclass(frozen=True)

@@ -48,11 +48,12 @@ def main(args: Args) -> None:
 
     from b2ff_gym.env import B2FFLiberoEnv
     from b2ff_policy.bank import BankConfig, FamiliarFutureBank
+    from b2ff_policy.harness import EvalConfig
     from b2ff_policy.leaderboard import LeaderboardConfig, run_leaderboard
     from b2ff_policy.policies import make_policy
     from b2ff_policy.protocol import TaskInfo, capabilities, reset_policy
     from b2ff_policy.recovery import RecoveryWrapper
-    from b2ff_policy.rules import RULES, RecoveryContext, make_rule
+    from b2ff_policy.rules import RecoveryContext, deployable_rules, make_rule
     from b2ff_policy.triggers import make_trigger
 
     torch.set_num_threads(1)
@@ -93,7 +94,7 @@ def main(args: Args) -> None:
 
         per_rule[f"candidates f={f}"] = _time(cands, args.repeats)
     cs = bank.candidates(5, cfg.offsets)
-    for name in RULES:
+    for name in deployable_rules():
         rule = make_rule(name)
 
         def sel(rule=rule) -> None:
@@ -117,7 +118,7 @@ def main(args: Args) -> None:
                     out=out,
                     policy=args.policy,
                     suites=("Object",),
-                    branching=branching,
+                    eval=EvalConfig(branching=branching),
                 )
             )
             wall = time.perf_counter() - t0

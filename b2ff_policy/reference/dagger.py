@@ -20,16 +20,17 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import multiprocessing as mp
 import os
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from b2ff_gym.demos import shard_dir, write_h5_atomic
+from b2ff_gym.jobs import run_jobs
+from b2ff_policy.protocol import NominalPolicy
+from b2ff_policy.rollout import EpisodeHooks, run_episode
 
 TAKEOVER_SEED_BASE = 200_000  # rollout r starts from sampled placement seed TAKEOVER_SEED_BASE + r
 
@@ -61,6 +62,20 @@ def _rollout_name(task_id: int, rollout: int) -> str:
     return f"rollout_{task_id:02d}_{rollout:03d}"
 
 
+class _DecisionSnapshots(EpisodeHooks):
+    """The env's snapshot at every decision point; pauses the policy at the suite's usual horizon."""
+
+    def __init__(self, env_u: Any, horizon: int) -> None:
+        self.env_u, self.horizon = env_u, horizon
+        self.snaps: list[Any] = []
+
+    def pause(self, obs: Any, info: dict[str, Any]) -> bool:
+        if info["episode_sim_steps"] >= self.horizon:
+            return True
+        self.snaps.append((self.env_u.snapshot(), obs, info))
+        return False
+
+
 def run_takeovers(
     env: Any, policy: Any, task_id: int, rollout: int, cfg: TakeoverConfig
 ) -> tuple[dict[str, Any], list[tuple[str, dict[str, Any], dict[str, Any]]]]:
@@ -75,18 +90,11 @@ def run_takeovers(
     policy.reset(info["instruction"], seed=pseed)
     home_pose = ScriptedExpert(env).home_pose  # the reset pose anchors the takeover expert's rotations
     L = policy.chunk_length
-    snaps: list[tuple[Any, dict[str, Any], dict[str, Any]]] = []  # (snapshot, obs, info) at decision points
-    term = trunc = False
-    while not (term or trunc) and info["episode_sim_steps"] < horizon:
-        snaps.append((env_u.snapshot(), obs, info))
-        _, a = policy.predict(obs)
-        if a.shape != (L, 7) or not np.all(np.isfinite(a)):
-            raise ValueError(f"policy returned a bad action chunk: shape {a.shape}")
-        for act in a:
-            obs, _, term, trunc, info = env.step(act)
-            if term or trunc:
-                break
-    success = bool(term)
+    hooks = _DecisionSnapshots(env_u, horizon)
+    run = run_episode(env, NominalPolicy(policy), obs, info, hooks=hooks, per_action=True)
+    if run.error:
+        raise ValueError(run.error)
+    snaps, success, info = hooks.snaps, run.success, run.info
     summary: dict[str, Any] = {
         "suite": env_u.suite.name,
         "task_id": task_id,
@@ -175,6 +183,11 @@ def _job(job: dict[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
+def _counts(summaries: list[dict[str, Any]]) -> dict[str, int]:
+    demos = sum(t["success"] for s in summaries for t in s["takeovers"])
+    return {"policy_failed": sum(not s["policy_success"] for s in summaries), "demos": demos}
+
+
 def collect_takeovers(cfg: TakeoverConfig) -> Path:
     """Collect (resumably, in parallel) and build ``<out>/<suite>.hdf5``; returns its path."""
     from b2ff_gym.suites import get_suite, num_tasks, task_meta
@@ -217,26 +230,10 @@ def collect_takeovers(cfg: TakeoverConfig) -> Path:
             )
     total = sum(len(j["rollouts"]) for j in jobs)
     t_start = time.perf_counter()
-    if total:
-        bar = tqdm(total=total, desc=f"takeovers {suite}", unit="rollout")
-        demos = failed = 0
-        for summaries in _results(jobs, cfg.workers):
-            failed += sum(not s["policy_success"] for s in summaries)
-            demos += sum(t["success"] for s in summaries for t in s["takeovers"])
-            bar.update(len(summaries))
-            bar.set_postfix(policy_failed=failed, demos=demos)
-        bar.close()
+    run_jobs(None, _job, jobs, total, workers=cfg.workers, desc=f"takeovers {suite}", unit="rollout", counts=_counts)
     path = build_takeover_file(cfg, suite, tasks, ckpt, sha)
     print(f"{path}: built in {time.perf_counter() - t_start:.1f} s")
     return path
-
-
-def _results(jobs: list[dict[str, Any]], workers: int) -> Any:
-    if workers <= 1:  # in-process: simplest to debug, no spawn cost
-        yield from map(_job, jobs)
-        return
-    with mp.get_context("spawn").Pool(workers) as pool:
-        yield from pool.imap_unordered(_job, jobs)
 
 
 def build_takeover_file(cfg: TakeoverConfig, suite: str, tasks: list[int], ckpt: str, sha: str = "") -> Path:

@@ -137,14 +137,6 @@ class ReturnsNaN(FakeForesightPolicy):
         return np.full((self.chunk_length, 7), np.nan, np.float32)
 
 
-def fake_job(job):
-    """A runner job for the resume tests: (ids, fail_on) -> rows; raises on ``fail_on`` (a "kill")."""
-    ids, fail_on = job
-    if fail_on in ids:
-        raise RuntimeError(f"killed at {fail_on}")
-    return [{"instance": i, "rule": "r", "seed": 0, "success": i % 2 == 0} for i in ids]
-
-
 def make_fake(suite: str, noise: float = 0.0, deterministic: bool = True):
     """A policy factory as a ``module:factory`` spec names it (``fake_policies:make_fake,noise=0.0``)."""
     p = DeterministicFake() if deterministic and noise == 0.0 else FakeForesightPolicy(noise=noise)

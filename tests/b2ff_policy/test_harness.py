@@ -7,10 +7,12 @@ import numpy as np
 import pytest
 from fake_policies import DeterministicFake, FakeInjectEnv, ReturnsNaN, fake_instance
 
-from b2ff_policy.harness import ORACLE, EvalConfig, run_instance
-from b2ff_policy.rules import RULES
+from b2ff_policy.harness import EvalConfig, run_instance
+from b2ff_policy.rules import deployable_rules
 
-ALL = (ORACLE, *RULES)
+ORACLE = "oracle"
+ONLINE = deployable_rules()
+ALL = (ORACLE, *ONLINE)  # the oracle first: the rules after it reuse its candidate branches
 SAME = ("success", "sim_steps", "f", "chosen_offset", "chosen_index", "modes", "injected", "error")
 
 
@@ -19,12 +21,12 @@ def _env():
 
 
 def test_branched_rows_equal_independent_episodes():
-    cfg = EvalConfig(rules=tuple(RULES), seed=3)
+    cfg = EvalConfig(rules=ONLINE, seed=3)
     branched = run_instance(_env(), DeterministicFake(), fake_instance(), cfg)
     alone = run_instance(
-        _env(), DeterministicFake(), fake_instance(), EvalConfig(rules=tuple(RULES), seed=3, branching="off")
+        _env(), DeterministicFake(), fake_instance(), EvalConfig(rules=ONLINE, seed=3, branching="off")
     )
-    assert [r["rule"] for r in branched] == [r["rule"] for r in alone] == list(RULES)
+    assert [r["rule"] for r in branched] == [r["rule"] for r in alone] == list(ONLINE)
     for a, b in zip(branched, alone, strict=True):
         assert {k: a[k] for k in SAME} == {k: b[k] for k in SAME}, a["rule"]
         assert a["branched"] and not b["branched"]

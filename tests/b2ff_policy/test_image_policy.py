@@ -12,8 +12,10 @@ import pytest
 
 from b2ff_policy.checker import check_foresight_policy
 from b2ff_policy.examples.image_policy import CAMERA, make_policy
-from b2ff_policy.harness import ORACLE, EvalConfig, run_instance
+from b2ff_policy.harness import EvalConfig, run_instance
 from b2ff_policy.protocol import capabilities
+
+ORACLE = "oracle"  # the candidate oracle (rules.CandidateOracle)
 
 SPEC = "b2ff_policy.examples.image_policy:make_policy"
 
@@ -36,7 +38,8 @@ def test_example_image_policy_on_a_real_leaderboard_instance(tmp_path):
     from b2ff_policy.leaderboard import LeaderboardConfig, run_leaderboard
 
     rules = ("no-fix", "random", ORACLE)
-    cfg = LeaderboardConfig(suites=("Object",), n=1, rules=rules, policy=SPEC, workers=1, qualitative=0, out=tmp_path)
+    ev = EvalConfig(rules=rules)
+    cfg = LeaderboardConfig(suites=("Object",), n=1, eval=ev, policy=SPEC, workers=1, qualitative=0, out=tmp_path)
     sm = run_leaderboard(cfg)
     assert sm["missing_rows"] == 0 and sm["policies"] == {"Object": SPEC}
     rows = {r["rule"]: r for r in map(json.loads, (tmp_path / "episodes.jsonl").read_text().splitlines())}

@@ -8,8 +8,10 @@ import math
 
 import pytest
 
-from b2ff_policy.harness import ORACLE
+from b2ff_policy.harness import EvalConfig
 from b2ff_policy.leaderboard import LeaderboardConfig, balanced, mcnemar_exact, per_suite_n, report, wilson
+
+ORACLE = "oracle"  # the candidate oracle (rules.CandidateOracle)
 
 
 def test_wilson_interval_known_values():
@@ -134,7 +136,12 @@ def test_real_short_leaderboard_run_and_resume(tmp_path):
     from b2ff_policy.oracle_data import label_mix, load_oracle_dataset
 
     cfg = LeaderboardConfig(
-        suites=("Object",), n=1, rules=("no-fix", "fixed-current", ORACLE), workers=1, qualitative=1, out=tmp_path
+        suites=("Object",),
+        n=1,
+        eval=EvalConfig(rules=("no-fix", "fixed-current", ORACLE)),
+        workers=1,
+        qualitative=1,
+        out=tmp_path,
     )
     sm = run_leaderboard(cfg)
     assert sm["instances"] == {"Object": 1} and sm["missing_rows"] == 0

@@ -9,7 +9,7 @@ from fake_policies import FakeForesightPolicy, fake_obs
 from b2ff_policy.bank import BankConfig, FamiliarFutureBank
 from b2ff_policy.protocol import Milestone
 from b2ff_policy.recovery import RecoveryConfig, RecoveryWrapper
-from b2ff_policy.rules import RULES, RecoveryContext, make_rule
+from b2ff_policy.rules import RULES, RecoveryContext, deployable_rules, make_rule
 from b2ff_policy.triggers import ControlledTrigger, DelayedTrigger, make_trigger
 
 
@@ -185,6 +185,8 @@ def test_registries_name_the_closest():
     assert "b2ff" not in RULES  # reserved for the learned selector (no placeholder)
     for name in RULES:
         assert make_rule(name).name == name
+    assert deployable_rules() == tuple(n for n in RULES if n != "oracle")
+    assert make_rule("oracle").needs_snapshot
 
 
 def test_bank_config_defaults_are_the_papers():

@@ -1,14 +1,15 @@
-"""Resumable JSONL runner: a killed run restarts without losing or duplicating a record; Ray backend."""
+"""The one job pool: a killed run restarts without losing or duplicating a record, with 1 and 2 workers,
+JSONL-writing or not; one pool kept across rounds; the Ray backend gives the same rows."""
 
 from __future__ import annotations
 
 import json
 
-import fake_policies
+import fake_jobs
 import pytest
-from fake_policies import fake_job
+from fake_jobs import fake_job
 
-from b2ff_policy.runner import load_done, run_jobs
+from b2ff_gym.jobs import JobPool, load_done, run_jobs
 
 
 def _key(r):
@@ -32,10 +33,38 @@ def test_resume_after_a_kill_loses_and_duplicates_nothing(tmp_path, workers):
     assert 0 < len(before) < 10 and all(r["instance"] != 7 for r in before)
     with open(path, "a") as f:
         f.write('{"instance": 9, "rule": "r", "se')  # torn last line of a killed writer
-    _run(path, list(range(10)), workers=workers)
+    done = _run(path, list(range(10)), workers=workers)
     lines = path.read_text().splitlines()
     ids = sorted(json.loads(x)["instance"] for x in lines)  # every line parses: the torn one was cut
     assert ids == list(range(10))  # each record exactly once
+    assert sorted(k[0] for k in done) == list(range(10))
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_without_a_path_rows_reach_on_rows_and_counts_only(tmp_path, workers):
+    seen, shown = [], []
+
+    def keep(rows):
+        seen.extend(rows)
+        return rows
+
+    def counts(rows):
+        shown.append(len(rows))
+        return {"ok": sum(r["success"] for r in rows)}
+
+    jobs = [([0, 1], None), ([2, 3], None), ([4], None)]
+    run_jobs(None, fake_job, jobs, 5, workers=workers, desc="t", on_rows=keep, counts=counts)
+    assert sorted(r["instance"] for r in seen) == [0, 1, 2, 3, 4]
+    assert sorted(shown) == [1, 2, 2]
+    assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+def test_one_pool_serves_several_rounds_with_the_same_workers():
+    with JobPool(2) as pool:
+        first = [r for rows in pool.imap(fake_job, [([0], None), ([1], None)]) for r in rows]
+        again = [r for rows in pool.imap(fake_job, [([2], None), ([3], None)]) for r in rows]
+    assert len({r["pid"] for r in first + again}) <= 2  # spawned once: never more than its two workers
+    assert pool._pool is None  # closed by the with block
 
 
 def test_unknown_backend_is_a_clear_error(tmp_path):
@@ -43,17 +72,19 @@ def test_unknown_backend_is_a_clear_error(tmp_path):
         run_jobs(
             tmp_path / "x.jsonl", fake_job, [([1], None)], 1, workers=1, desc="t", key=_key, done={}, backend="dask"
         )
+    with pytest.raises(ValueError, match="process, ray"):
+        JobPool(1, "dask")
 
 
 def test_ray_backend_runs_the_same_rows(tmp_path):
     ray = pytest.importorskip("ray")  # installed by .ci/setup (the `ray` extra)
     from ray import cloudpickle
 
-    cloudpickle.register_pickle_by_value(fake_policies)  # the test module is not importable on Ray's workers
+    cloudpickle.register_pickle_by_value(fake_jobs)  # the test module is not importable on Ray's workers
     try:
         done = _run(tmp_path / "ray.jsonl", list(range(5)), workers=1, backend="ray")
     finally:
-        cloudpickle.unregister_pickle_by_value(fake_policies)
+        cloudpickle.unregister_pickle_by_value(fake_jobs)
         if ray.is_initialized():
             ray.shutdown()
     assert sorted(k[0] for k in done) == list(range(5))
