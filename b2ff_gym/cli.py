@@ -59,23 +59,21 @@ def _function(target: str) -> Any:
     return getattr(importlib.import_module(module), name)
 
 
-def _split_preset(argv: list[str], commands: dict[str, Command], presets: dict[str, dict[str, Any]]) -> tuple:
-    """(argv without ``--preset NAME``, {command: its default config}): the named preset of the command in
-    argv becomes that command's defaults, which its other flags override."""
-    defaults: dict[str, Any] = {name: cls for name, (cls, _) in commands.items()}
+def _split_preset(argv: list[str], presets: dict[str, dict[str, Any]]) -> tuple[list[str], str, Any]:
+    """(argv without ``--preset NAME``, the command, its preset config) if argv names a preset, else
+    (argv, "", None)."""
     for i, a in enumerate(argv):
         if a != "--preset" and not a.startswith("--preset="):
             continue
         value, drop = (argv[i + 1] if i + 1 < len(argv) else "", 2) if a == "--preset" else (a.partition("=")[2], 1)
-        cmd = next((x for x in argv[:i] if x in commands), "")
+        cmd = argv[0] if argv and argv[0] in presets else ""
         known = presets.get(cmd, {})
         if value not in known:
             close = difflib.get_close_matches(value, list(known), n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise SystemExit(f"b2ff {cmd}: preset {value!r} is not one of {', '.join(known) or 'none'}{hint}")
-        defaults[cmd] = known[value]
-        return argv[:i] + argv[i + drop :], defaults
-    return argv, defaults
+        return argv[:i] + argv[i + drop :], cmd, known[value]
+    return argv, "", None
 
 
 def run_cli(
@@ -84,9 +82,13 @@ def run_cli(
     argv: Sequence[str] | None = None,
     prog: str = "b2ff",
 ) -> Any:
-    """Parse ``argv`` into one command's config (a preset as its defaults, if named) and run it."""
-    args, defaults = _split_preset(list(sys.argv[1:] if argv is None else argv), commands, presets)
-    cfg = tyro.extras.subcommand_cli_from_dict(defaults, prog=prog, args=args)
+    """Parse ``argv`` into one command's config and run the command's function with it. With
+    ``--preset NAME`` the command's named preset gives the defaults, which its other flags override."""
+    args, cmd, preset = _split_preset(list(sys.argv[1:] if argv is None else argv), presets)
+    if preset is not None:
+        cfg = tyro.cli(commands[cmd][0], default=preset, args=args[1:], prog=f"{prog} {cmd}")
+    else:
+        cfg = tyro.extras.subcommand_cli_from_dict({n: c for n, (c, _) in commands.items()}, prog=prog, args=args)
     by_type = {cls: target for cls, target in commands.values()}
     return _function(by_type[type(cfg)])(cfg)
 

@@ -81,3 +81,17 @@ def test_unknown_rule_and_branching_fail_before_running():
         run_instance(_env(), DeterministicFake(), fake_instance(), EvalConfig(rules=("fixed-currnet",)))
     with pytest.raises(ValueError, match="branching"):
         run_instance(_env(), DeterministicFake(), fake_instance(), EvalConfig(branching="sometimes"))
+
+
+def test_the_oracle_is_a_registered_rule_that_only_the_harness_runs():
+    from b2ff_policy.harness import run_recovery_episode
+    from b2ff_policy.recovery import RecoveryWrapper
+    from b2ff_policy.rules import is_deployable, make_rule
+    from b2ff_policy.triggers import make_trigger
+
+    oracle = make_rule(ORACLE)
+    assert oracle.needs_snapshot and not is_deployable(ORACLE) and ORACLE not in ONLINE
+    assert oracle.outcome([False, True, True]) == (True, 1) and oracle.outcome([False, False]) == (False, 0)
+    w = RecoveryWrapper(DeterministicFake(), oracle, make_trigger("controlled"))
+    with pytest.raises(RuntimeError, match="cannot select online"):
+        run_recovery_episode(_env(), w, fake_instance())
