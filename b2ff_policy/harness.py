@@ -1,4 +1,4 @@
-"""Evaluation harness: (policy, rules) over failure instances, paired and resumable (issue 5, sec. 5).
+"""Evaluation harness: (policy, rules) over failure instances, paired (paper Sec. 4.1, App. F).
 
 Per instance, *shared-prefix branching* (the default for a deterministic policy) runs the nominal
 prefix once, up to the decision point where the trigger fires, snapshots the env and the wrapper, and

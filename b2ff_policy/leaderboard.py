@@ -1,4 +1,4 @@
-"""``b2ff leaderboard``: every selection rule on the same held-out failure instances (issue 5, sec. 6).
+"""``b2ff leaderboard``: every selection rule on the same held-out failure instances (paper Sec. 4.2, App. E-F).
 
     b2ff leaderboard                                 # quick: 12 test instances over the shipped suites
     b2ff leaderboard --n 0 --suites Object Spatial   # whole test splits (150 instances per suite)
@@ -320,14 +320,16 @@ def default_suites(spec: PolicySpec) -> list[str]:
 
 
 def _check_fingerprint(done: dict, spec: PolicySpec, suite: str, label: str, ids: set[str], path: Path) -> None:
-    """Refuse to resume into rows of another version of the policy (its code or weights changed since).
-    Only when rows exist is the policy made here, to fingerprint it; rows written before fingerprints
-    existed carry none and are taken as they are."""
+    """Refuse to resume into rows of another version of the policy (its code or weights changed since),
+    or rows without a fingerprint. Only when rows exist is the policy made here, to fingerprint it."""
     from b2ff_policy.policies import fingerprint, make_policy
 
-    shas = _shas(done, label, ids)
-    if not shas:
+    rows = [r for k, r in done.items() if k[0] == label and k[1] in ids]
+    if not rows:
         return
+    if any(not r.get("policy_sha") for r in rows):
+        raise ValueError(f"{path} holds rows of policy {label!r} on {suite} without a fingerprint: use another --out")
+    shas = _shas(done, label, ids)
     now = fingerprint(make_policy(spec, suite))["sha"]
     if shas != {now}:
         raise ValueError(

@@ -1,4 +1,4 @@
-"""Qualitative leaderboard output (issue 5, sec. 6): for a few instances, the familiar-future bank as a
+"""Qualitative leaderboard output (paper Sec. 4.3, App. H.3): for a few instances, the familiar-future bank as a
 filmstrip with C_f framed and the chosen milestone boxed, and each shown rule's rollout as an MP4.
 
 The episodes are replayed one env step at a time with a renderer (the leaderboard itself runs without

@@ -44,7 +44,7 @@ RESULTS = Path("benchmarks/results")
 BASELINE = RESULTS / "board_regression_baseline.jsonl"
 PIPELINES = RESULTS / "pipeline_regression_baseline.json"
 PARTS = ("board", "nominal", "demos", "takeovers")
-# identity of the policy (a path before issue 17, a spec after) and how it was fingerprinted
+# the policy's identity (its label and fingerprint): a refactor may rename it without changing an outcome
 _IGNORED = ("policy", "policy_sha", "policy_fingerprint")
 _BOOKKEEPING = ("reused", "new_sim_steps")
 

@@ -1,4 +1,4 @@
-"""``b2ff collect-takeovers``: expert-takeover demos from the reference policy's own mistakes (issue 4).
+"""``b2ff collect-takeovers``: expert-takeover demos from the reference policy's own mistakes.
 
 The scripted demos never show a missed grasp, so a policy that closes its fingers on air carries on as
 if holding (measured on Goal). Here the *policy* drives, and the scripted expert takes over from states
@@ -197,9 +197,8 @@ def collect_takeovers(cfg: TakeoverConfig) -> Path:
     ckpt = str(cfg.checkpoint or shipped_checkpoint(suite))
     sha = checkpoint_fingerprint(ckpt)
     done = _done(cfg.out, suite)
-    # same path *and* same weights (a retrained checkpoint at the same path is another policy); sidecars
-    # written before fingerprints were recorded are matched by path alone
-    other = {s["checkpoint"] for s in done.values() if s["checkpoint"] != ckpt or s.get("checkpoint_sha", sha) != sha}
+    # same path *and* same weights (a retrained checkpoint at the same path is another policy)
+    other = {s["checkpoint"] for s in done.values() if s["checkpoint"] != ckpt or s.get("checkpoint_sha") != sha}
     if other:
         raise ValueError(
             f"{shard_dir(cfg.out, suite)} holds rollouts of another checkpoint ({sorted(other)}): use another --out"

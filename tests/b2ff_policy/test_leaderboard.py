@@ -175,3 +175,13 @@ def test_real_short_leaderboard_run_and_resume(tmp_path):
     (tmp_path / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in edited))
     with pytest.raises(ValueError, match="another version of policy 'reference'"):
         run_leaderboard(LeaderboardConfig(**{**cfg.__dict__, "qualitative": 0}))
+
+
+def test_resuming_into_rows_without_a_fingerprint_is_refused(tmp_path):
+    from b2ff_policy.leaderboard import _check_fingerprint
+    from b2ff_policy.policies import PolicySpec
+
+    done = {("reference", "i0", "no-fix", 0): {"instance": "i0", "rule": "no-fix"}}  # no policy_sha
+    with pytest.raises(ValueError, match="without a fingerprint"):
+        _check_fingerprint(done, PolicySpec.parse("reference"), "Object", "reference", {"i0"}, tmp_path / "e.jsonl")
+    _check_fingerprint(done, PolicySpec.parse("reference"), "Object", "reference", {"other"}, tmp_path / "e.jsonl")
