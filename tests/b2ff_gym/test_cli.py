@@ -39,3 +39,13 @@ def test_a_preset_gives_the_defaults_and_flags_override_it():
     assert run_cli(TABLE, PRESETS, ["toy", "--preset=big", "--n", "2"]) == "bb"
     with pytest.raises(SystemExit, match="preset 'bgi' is not one of big \\(did you mean 'big'\\?\\)"):
         run_cli(TABLE, PRESETS, ["toy", "--preset", "bgi"])
+
+
+def test_importing_the_env_prints_no_robosuite_macro_warnings():
+    import subprocess
+    import sys
+
+    code = "import b2ff_gym.env, robosuite, logging; logging.getLogger('robosuite_logs').warning('still on')"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = r.stdout + r.stderr
+    assert "private macro file" not in out and "still on" in out  # other robosuite records still print
