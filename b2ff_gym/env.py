@@ -6,40 +6,26 @@ Paper Sec. 4.1 and App. E ("Failure-Injected LIBERO Benchmark"), App. B.1 (recov
 from __future__ import annotations
 
 import copy
-import math
 from typing import Any
 
 import gymnasium as gym
-import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from b2ff_gym import _libero, inject, snapshot
-from b2ff_gym.failures import FAILURE_BINS, FAILURE_TYPES, OBJECT_TYPES, FailureSpec, in_bin, parse_failure
+from b2ff_gym import _libero, inject, render, snapshot
+from b2ff_gym.failures import FAILURE_TYPES
+from b2ff_gym.options import parse_reset_options
 from b2ff_gym.suites import (
     NUM_SETTLE_STEPS,
+    POSE_DIM,
     SETTLE_ACTION,
     get_suite,
-    num_tasks,
     suite_max_counts,
     task_meta,
-    unpad_object_state,
 )
 
 OBS_MODES = ("rgb+state", "state", "rgb")
-RESET_KEYS = ("task_id", "init_state_id", "placement_seed", "failure", "instance")
 STATE_DIM = 16  # eef pos (3), eef quat xyzw (4), gripper qpos (2), joint pos (7)
-POSE_DIM = 7  # object pos (3) + quat xyzw (4)
-
-INJECT_SETTLE_STEPS = 10  # control steps (0.5 s) the scene settles after an object perturbation
-PUSH_MAX_STEPS = 60  # control steps of the closed-loop OSC push (gripper_xy)
-PUSH_TOL = 0.001  # m
-MAX_ATTEMPTS = 12  # directions tried before a requested failure is declared impossible here
-OTHER_OBJECT_TOL = 0.01  # m: a perturbation that moves another object further is rejected
-MIN_SETTLED_TILT_DEG = 20.0  # a laydown whose object rolls back below this is no laydown: rejected
-# m: lifts tried, lowest first, to clear contacts (App. E: "a small lift when needed"). A plate
-# standing on its rim needs ~its radius; a bowl shifted off the ramekin it sits on needs a few cm.
-LIFT_STEPS = np.arange(0.0, 0.1201, 0.005)
 
 
 class B2FFLiberoEnv(gym.Env):
@@ -202,9 +188,7 @@ class B2FFLiberoEnv(gym.Env):
 
     # ------------------------------------------------------------------ observations
     def _render_camera(self, cam: str) -> np.ndarray:
-        h, w = self.camera_size
-        # MuJoCo's offscreen buffer is bottom-up: flip to an upright image.
-        return np.ascontiguousarray(self._raw.env.sim.render(w, h, camera_name=cam)[::-1])
+        return render.render_camera(self, cam)
 
     def _build_obs(self, raw_obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         obs: dict[str, np.ndarray] = {}
@@ -253,71 +237,7 @@ class B2FFLiberoEnv(gym.Env):
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        options = dict(options or {})
-        unknown = sorted(set(options) - set(RESET_KEYS))
-        if unknown:
-            raise ValueError(f"unknown reset option(s) {unknown}; allowed: {', '.join(RESET_KEYS)}")
-        if "instance" in options:
-            inst = options.pop("instance")
-            clash = sorted(set(options) & {"task_id", "init_state_id", "placement_seed", "failure"})
-            if clash:
-                raise ValueError(f"reset options {clash} cannot be combined with 'instance'")
-            options.update(self._instance_options(inst))
-
-        rng = self.np_random
-        u_task, u_init = rng.random(2)  # always drawn: same seed => same episode
-        task_id = options.get("task_id")
-        if task_id is None:
-            task_id = self.fixed_task_id if self.fixed_task_id is not None else int(u_task * num_tasks(self.suite.name))
-        else:
-            task_meta(self.suite.name, task_id)
-            if self.fixed_task_id is not None and task_id != self.fixed_task_id:
-                raise ValueError(f"task_id {task_id} differs from the env's fixed task_id {self.fixed_task_id}")
-        n_init = task_meta(self.suite.name, task_id)["n_init_states"]
-        init_id = options.get("init_state_id")
-        placement_seed = options.get("placement_seed")
-        if placement_seed is not None:
-            if init_id is not None:
-                raise ValueError("reset options init_state_id and placement_seed exclude each other")
-            bad = isinstance(placement_seed, bool) or not isinstance(placement_seed, (int, np.integer))
-            if bad or placement_seed < 0:
-                raise ValueError(f"placement_seed {placement_seed!r} must be an int >= 0")
-        elif init_id is None:
-            init_id = int(u_init * n_init)
-        elif isinstance(init_id, bool) or not isinstance(init_id, (int, np.integer)) or not 0 <= init_id < n_init:
-            raise ValueError(f"init_state_id {init_id!r} is not one of 0..{n_init - 1}")
-
-        spec: FailureSpec | None = None
-        if "failure" in options and not self.inject and options["failure"] is not None:
-            raise ValueError(
-                f"{self.spec.id if self.spec else 'this env'} does not inject failures; use the -Inject- id"
-            )
-        if self.inject:
-            fopt = options.get("failure", {})
-            if fopt is not None:
-                types = self.failure_types
-                if (
-                    isinstance(fopt, dict)
-                    and fopt.get("object") is None
-                    and not _goal_objects(task_meta(self.suite.name, task_id))
-                ):
-                    # No movable goal object (e.g. "turn on the stove"): sample only gripper pushes.
-                    types = tuple(t for t in types if t not in OBJECT_TYPES)
-                    if not types and fopt.get("type") is None:
-                        raise ValueError(
-                            f"task {task_id} has no movable goal object and failure_types {self.failure_types} "
-                            "allows only object failures"
-                        )
-                spec = parse_failure(
-                    fopt,
-                    rng,
-                    step_range=self.failure_step_range,
-                    max_step=self.horizon,
-                    types=types or self.failure_types,
-                    bins=self.failure_bins,
-                )
-                if spec.type in OBJECT_TYPES:
-                    self._check_object_choice(task_id, spec.object)
+        task_id, init_id, placement_seed, spec = parse_reset_options(self, options)
 
         self._load_task(int(task_id))
         if placement_seed is not None:
@@ -355,23 +275,6 @@ class B2FFLiberoEnv(gym.Env):
         self._raw_obs = raw_obs
         return self._build_obs(raw_obs), self._info()
 
-    def _check_object_choice(self, task_id: int, obj: str | None) -> None:
-        meta = task_meta(self.suite.name, task_id)
-        if obj is not None and obj not in meta["objects"]:
-            raise ValueError(f"failure object {obj!r} is not one of the task's objects {meta['objects']}")
-        if obj is None and not _goal_objects(meta):
-            raise ValueError(
-                f"task {task_id} ({meta['instruction']!r}) has no movable goal object for object failures; "
-                f"name one of {meta['objects']} or use gripper_xy"
-            )
-
-    def _instance_options(self, inst: Any) -> dict[str, Any]:
-        if not isinstance(inst, dict) or not {"suite", "task_id", "init_state_id", "failure"} <= set(inst):
-            raise ValueError("instance must be a dict with suite, task_id, init_state_id, failure (see load_instances)")
-        if get_suite(inst["suite"]).name != self.suite.name:
-            raise ValueError(f"instance suite {inst['suite']!r} does not match the env's suite {self.suite.name!r}")
-        return {"task_id": inst["task_id"], "init_state_id": inst["init_state_id"], "failure": inst["failure"]}
-
     def _check_action(self, action: Any) -> np.ndarray:
         a = np.asarray(action, dtype=np.float64)
         if a.shape != self.action_space.shape:
@@ -399,7 +302,7 @@ class B2FFLiberoEnv(gym.Env):
                 break
             spec = ep["failure_spec"]
             if spec is not None and ep["t"] == spec.step and not ep["failure_info"]["injected"]:
-                self._inject(spec)
+                inject.inject_failure(self, spec)
                 if ep["success"]:
                     break
             if ep["t"] >= self.horizon:
@@ -427,70 +330,7 @@ class B2FFLiberoEnv(gym.Env):
         to the eef pose ``state[0:7]`` (a predicted state's joints need not match its eef pose).
         Needs a renderer: make the env with ``obs_mode="rgb"``/``"rgb+state"`` or ``render_mode="rgb_array"``.
         """
-        if not self._needs_renderer:
-            raise RuntimeError(
-                "render_state needs a renderer: make the env with obs_mode='rgb+state' (or render_mode='rgb_array')"
-            )
-        if self._raw is None or not self._episode:
-            raise RuntimeError("call reset() before render_state()")
-        state = np.asarray(state, np.float64).reshape(-1)
-        obj = np.asarray(object_state, np.float64).reshape(-1)
-        n_obj, n_j = len(self._meta["objects"]), len(self._meta["articulation_joints"])
-        if state.shape != (16,):
-            raise ValueError(
-                f"state must have 16 values (eef pos, eef quat xyzw, gripper 2, arm joints 7), not {state.shape}"
-            )
-        obj = unpad_object_state(obj, n_obj, n_j, self.n_object_slots, self.n_joint_slots)
-        e = self._raw.env
-        model, data = e.sim.model._model, e.sim.data._data
-        robot = e.robots[0]
-        snap = snapshot.capture(self._raw)
-        try:
-            for i, n in enumerate(self._meta["objects"]):
-                a = self._obj_qpos_addr[n][0]
-                pos, q = obj[i * POSE_DIM : i * POSE_DIM + 3], obj[i * POSE_DIM + 3 : (i + 1) * POSE_DIM]
-                data.qpos[a : a + 3] = pos
-                data.qpos[a + 3 : a + 7] = np.array([q[3], q[0], q[1], q[2]]) / max(np.linalg.norm(q), 1e-9)
-            for j, addr in enumerate(self._joint_qpos_addr):
-                data.qpos[addr] = obj[n_obj * POSE_DIM + j]
-            data.qpos[robot._ref_gripper_joint_pos_indexes] = state[7:9]
-            arm = np.asarray(robot._ref_joint_pos_indexes)
-            data.qpos[arm] = state[9:16]
-            data.qvel[:] = 0
-            mujoco.mj_forward(model, data)
-            if solve_ik:
-                self._ik(state[0:3], state[3:7], ik_iters)
-            return {key: self._render_camera(cam) for key, cam in self.cameras.items()}
-        finally:
-            snapshot.restore(self._raw, snap)
-
-    def _ik(self, pos: np.ndarray, quat_xyzw: np.ndarray, iters: int) -> None:
-        """Damped-least-squares IK of the arm to an eef pose (grip-site position, hand-body rotation,
-        as robosuite's ``eef_pos`` / ``eef_quat`` observables define them); leaves the sim posed."""
-        e = self._raw.env
-        model, data = e.sim.model._model, e.sim.data._data
-        robot = e.robots[0]
-        arm_q = np.asarray(robot._ref_joint_pos_indexes)
-        arm_v = np.asarray(robot._ref_joint_vel_indexes)
-        site = robot.eef_site_id
-        body = model.body(robot.robot_model.eef_name).id
-        target = np.zeros(9)
-        q = np.asarray(quat_xyzw, np.float64)
-        mujoco.mju_quat2Mat(target, np.array([q[3], q[0], q[1], q[2]]) / max(np.linalg.norm(q), 1e-9))
-        r_tgt = target.reshape(3, 3)
-        jp, jr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
-        lo, hi = model.jnt_range[[model.joint(j).id for j in robot.robot_joints]].T
-        for _ in range(iters):
-            r_cur = data.xmat[body].reshape(3, 3)
-            err = np.concatenate([pos - data.site_xpos[site], 0.5 * np.cross(r_cur.T, r_tgt.T).sum(0)])
-            if np.linalg.norm(err[:3]) < 1e-4 and np.linalg.norm(err[3:]) < 1e-3:
-                break
-            mujoco.mj_jacSite(model, data, jp, None, site)
-            mujoco.mj_jacBody(model, data, None, jr, body)
-            jac = np.vstack([jp[:, arm_v], jr[:, arm_v]])
-            dq = jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(6), err)
-            data.qpos[arm_q] = np.clip(data.qpos[arm_q] + dq, lo, hi)
-            mujoco.mj_forward(model, data)
+        return render.render_state(self, state, object_state, solve_ik=solve_ik, ik_iters=ik_iters)
 
     def close(self) -> None:
         if self._raw is not None:
@@ -528,161 +368,3 @@ class B2FFLiberoEnv(gym.Env):
         # sampling timers and shift every later sample.
         self._raw_obs = copy.deepcopy(extra["raw_obs"])
         return self._build_obs(self._raw_obs), self._info()
-
-    # ------------------------------------------------------------------ failure injection
-    def _injection_step(self, pos_cmd: np.ndarray | None = None) -> None:
-        """One control step the policy does not see: hold the pose (or move by ``pos_cmd``), keep the
-        last gripper command."""
-        a = np.zeros(7)
-        if pos_cmd is not None:
-            a[:3] = pos_cmd
-        a[-1] = self._episode["gripper_cmd"]
-        self._raw_obs, _, success, _ = self._raw.step(a)
-        self._episode["success"] = self._episode["success"] or bool(success)
-
-    def _object_xy(self) -> dict[str, np.ndarray]:
-        data = self._raw.env.sim.data
-        return {n: data.qpos[a[0] : a[0] + 3].copy() for n, a in self._obj_qpos_addr.items()}
-
-    def _resolve_object(self, spec: FailureSpec) -> str:
-        if spec.object is not None:
-            return spec.object
-        # Paper App. E: the target or goal object; for a multi-step goal, one not yet in its goal state.
-        goals = _goal_objects(self._meta)
-        for pred, name in goals:
-            if not self._raw.env._eval_predicate(pred):
-                return name
-        return goals[0][1]
-
-    def _inject(self, spec: FailureSpec) -> None:
-        """Apply ``spec`` at the end of policy sim step ``spec.step``, retrying other directions."""
-        ep = self._episode
-        rng = self.np_random
-        before = self.snapshot()
-        attempts: list[dict[str, Any]] = []
-        obj = None if spec.type == "gripper_xy" else self._resolve_object(spec)
-        params = spec.to_dict()
-        result = None
-        # Same type, bin and magnitude; other directions drawn from the env's RNG.
-        if spec.type == "object_laydown":
-            others = [(ax, sg) for ax in ("x", "y") for sg in (1, -1) if (ax, sg) != (spec.axis, spec.sign)]
-            retries = [{"axis": ax, "sign": sg} for ax, sg in (others[i] for i in rng.permutation(len(others)))]
-        else:
-            retries = [{"direction_deg": float(d)} for d in rng.uniform(0.0, 360.0, MAX_ATTEMPTS - 1)]
-        for k in range(1 + len(retries)):
-            if k > 0:
-                params = {**params, **retries[k - 1]}
-            result, reason = self._apply(spec.type, spec.bin, params, obj)
-            if result is not None:
-                break
-            attempts.append(
-                {k2: params[k2] for k2 in ("direction_deg", "axis", "sign") if k2 in params} | {"rejected": reason}
-            )
-            self._restore_keep_rng(before)
-        info = ep["failure_info"]
-        info.update({"object": obj, "attempts": attempts, "sim_step": ep["t"]})
-        if result is None:
-            info["injected"] = False
-            info["error"] = f"no valid {spec.type} perturbation in bin {spec.bin} after {MAX_ATTEMPTS} directions"
-            return
-        info.update({"injected": True, "applied": result, "used": {k2: params[k2] for k2 in params if k2 != "step"}})
-        # Paper App. B.1: a perturbation between two decision chunks starts recovery at the next one.
-        ep["recovery_entry"] = math.ceil(ep["t"] / self.decision_chunk)
-
-    def _restore_keep_rng(self, snap: snapshot.SimSnapshot) -> None:
-        """Undo a rejected attempt: sim, observation and success flag; the RNG stream goes on."""
-        snapshot.restore(self._raw, snap)
-        self._raw_obs = copy.deepcopy(snap.extra["raw_obs"])
-        self._episode["success"] = snap.extra["episode"]["success"]
-
-    def _apply(self, ftype: str, fbin: int, p: dict[str, Any], obj: str | None) -> tuple[dict[str, Any] | None, str]:
-        e = self._raw.env
-        model, data = e.sim.model._model, e.sim.data._data
-        objs_before = self._object_xy()
-        if ftype == "gripper_xy":
-            eef0 = data.site_xpos[e.robots[0].eef_site_id].copy()
-            th = np.deg2rad(p["direction_deg"])
-            target = eef0 + p["magnitude_m"] * np.array([np.cos(th), np.sin(th), 0.0])
-            why = inject.workspace_violation(self._raw, target)
-            if why:
-                return None, why
-            # Closed-loop OSC push: the policy is not queried while it is applied (see README).
-            for _ in range(PUSH_MAX_STEPS):
-                err = target - data.site_xpos[e.robots[0].eef_site_id]
-                if np.linalg.norm(err[:2]) < PUSH_TOL:
-                    break
-                self._injection_step(np.clip(1.5 * err / 0.05, -1.0, 1.0))
-            for _ in range(3):
-                self._injection_step()
-            eef1 = data.site_xpos[e.robots[0].eef_site_id].copy()
-            disp = eef1[:2] - eef0[:2]
-            applied = {
-                "magnitude_m": float(np.linalg.norm(disp)),
-                "direction_deg": float(np.degrees(np.arctan2(disp[1], disp[0])) % 360),
-                "dz_m": float(eef1[2] - eef0[2]),
-            }
-            if not in_bin(ftype, fbin, applied["magnitude_m"]):
-                return None, f"push reached {applied['magnitude_m']:.4f} m, outside bin {FAILURE_BINS[ftype][fbin]}"
-            objs_after = self._object_xy()
-            for n in objs_before:
-                moved = np.linalg.norm(objs_after[n][:2] - objs_before[n][:2])
-                carried = np.linalg.norm((objs_after[n][:2] - objs_before[n][:2]) - disp) < 0.015
-                if moved > OTHER_OBJECT_TOL and not carried:
-                    return None, f"push moved {n} by {moved:.3f} m"
-            return applied, ""
-
-        qa, va = self._obj_qpos_addr[obj], self._obj_qvel_addr[obj]
-        pose0 = data.qpos[qa[0] : qa[1]].copy()  # pos (3) + quat wxyz (4)
-        new = pose0.copy()
-        if ftype == "object_xy":
-            th = np.deg2rad(p["direction_deg"])
-            new[:2] += p["magnitude_m"] * np.array([np.cos(th), np.sin(th)])
-        else:
-            new[3:] = inject.tilted_quat(pose0[3:], p["axis"], p["sign"], p["angle_deg"])
-        why = inject.workspace_violation(self._raw, new[:3], reference=pose0[:3])
-        if why:
-            return None, why
-        lift_used = None
-        for lift in LIFT_STEPS:
-            data.qpos[qa[0] : qa[1]] = new + np.array([0, 0, lift, 0, 0, 0, 0])
-            data.qvel[va[0] : va[1]] = 0.0
-            mujoco.mj_forward(model, data)
-            depth, other = inject.max_penetration(model, data, self._obj_bodies[obj])
-            if depth <= inject.PENETRATION_TOL:
-                lift_used = lift
-                break
-        if lift_used is None:
-            return None, f"interpenetrates {other} by {depth * 1000:.1f} mm"
-        placed = data.qpos[qa[0] : qa[1]].copy()
-        for _ in range(INJECT_SETTLE_STEPS):
-            self._injection_step()
-        pose1 = data.qpos[qa[0] : qa[1]].copy()
-        disp = pose1[:2] - pose0[:2]
-        applied = {
-            "magnitude_m": float(np.linalg.norm(disp)),  # after settling
-            "direction_deg": float(np.degrees(np.arctan2(disp[1], disp[0])) % 360),
-            # Laydown: the tilt written into the free joint, measured from the sim pose, and where
-            # the dynamics left it (round-based objects such as bowls roll partly back).
-            "tilt_deg": inject.tilt_deg(pose0[3:], placed[3:]),
-            "settled_tilt_deg": inject.tilt_deg(pose0[3:], pose1[3:]),
-            "lift_m": float(lift_used),
-            "dz_m": float(pose1[2] - pose0[2]),
-        }
-        value = applied["magnitude_m"] if ftype == "object_xy" else applied["tilt_deg"]
-        if not in_bin(ftype, fbin, value):
-            return None, f"applied {value:.4g}, outside bin {FAILURE_BINS[ftype][fbin]}"
-        if ftype == "object_laydown" and applied["settled_tilt_deg"] < MIN_SETTLED_TILT_DEG:
-            return None, f"object rolled back upright (settled tilt {applied['settled_tilt_deg']:.1f} deg)"
-        why = inject.workspace_violation(self._raw, pose1[:3], reference=pose0[:3])
-        if why:
-            return None, f"after settling: {why}"
-        objs_after = self._object_xy()
-        for n in objs_before:
-            if n != obj and np.linalg.norm(objs_after[n][:2] - objs_before[n][:2]) > OTHER_OBJECT_TOL:
-                return None, f"moved {n} too"
-        return applied, ""
-
-
-def _goal_objects(meta: dict[str, Any]) -> list[tuple[list[str], str]]:
-    """(predicate, object) for each goal predicate whose first argument is a movable object."""
-    return [(pred, pred[1]) for pred in meta["goal_state"] if len(pred) == 3 and pred[1] in meta["objects"]]

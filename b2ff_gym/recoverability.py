@@ -58,8 +58,8 @@ def candidate(base: dict[str, Any], k: int, r: int, seed: int = INSTANCE_SEED) -
     suite_idx = list(SUITES).index(spec.name)
     rng = np.random.default_rng([seed, suite_idx, list(SPLITS).index(base["split"]), k, r])
     ftype, fbin = base["failure"]["type"], base["failure"]["bin"]
-    from b2ff_gym.env import _goal_objects
     from b2ff_gym.failures import OBJECT_TYPES
+    from b2ff_gym.inject import goal_objects as _goal_objects
     from b2ff_gym.suites import num_tasks
 
     tasks = [

@@ -43,6 +43,7 @@ SUITES: dict[str, SuiteSpec] = {
 }
 NUM_SETTLE_STEPS = 10  # openpi's num_steps_wait: objects settle after the init state is loaded
 SETTLE_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)  # openpi's LIBERO_DUMMY_ACTION (gripper open)
+POSE_DIM = 7  # one object slot of ``object_state``: pos (3) + quat xyzw (4)
 
 
 def get_suite(name: str) -> SuiteSpec:

@@ -316,9 +316,9 @@ def test_rejected_attempts_leave_no_trace(cached_env, tree_equal, monkeypatch):
         return [env.step(acts[10 * k : 10 * k + 10]) for k in range(3)]
 
     clean = run(None)
-    import b2ff_gym.env as env_module
+    import b2ff_gym.inject as inject_module
 
-    monkeypatch.setattr(env_module, "in_bin", lambda *a: False)  # reject after the push / settling
+    monkeypatch.setattr(inject_module, "in_bin", lambda *a: False)  # reject after the push / settling
     for ftype in ("gripper_xy", "object_xy"):
         tried = run({"type": ftype, "step": 12})
         f = tried[-1][4]["failure"]
