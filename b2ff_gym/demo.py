@@ -74,18 +74,19 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             frames = [np.concatenate([obs["agentview_image"], obs["wrist_image"]], axis=1)]
         if expert:
             from b2ff_gym.expert import ScriptedExpert
+            from b2ff_gym.render import render_camera
 
             policy = ScriptedExpert(env)
             raw = env.unwrapped
             cams = (raw.cameras["agentview_image"], raw.cameras["wrist_image"])
-            frames = [np.concatenate([raw._render_camera(c) for c in cams], axis=1)]
+            frames = [np.concatenate([render_camera(raw, c) for c in cams], axis=1)]
             t = 0
             while not done:
                 obs, _, terminated, truncated, info = env.step(policy.act(obs))
                 t += 1
                 done = terminated or truncated
                 if t % cfg.action_chunk == 0 or done:
-                    frames.append(np.concatenate([raw._render_camera(c) for c in cams], axis=1))
+                    frames.append(np.concatenate([render_camera(raw, c) for c in cams], axis=1))
         while not done:
             obs, _, terminated, truncated, info = env.step(_policy_chunk(cfg.policy, rng, cfg.action_chunk))
             frames.append(np.concatenate([obs["agentview_image"], obs["wrist_image"]], axis=1))

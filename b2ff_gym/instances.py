@@ -26,7 +26,7 @@ INSTANCE_SEED = 20261213  # fixed: the committed files are a function of this se
 TEST_POOL_FRACTION = 0.5  # per task, the first half of a seeded permutation of init ids is test-only
 
 
-def _path(suite: str, split: str) -> Path:
+def instance_path(suite: str, split: str) -> Path:
     return INSTANCE_DIR / f"{get_suite(suite).name.lower()}_{split}.jsonl"
 
 
@@ -96,7 +96,7 @@ def write_instances(seed: int = INSTANCE_SEED) -> list[Path]:
     paths = []
     for suite in SUITES:
         for split in SPLITS:
-            path = _path(suite, split)
+            path = instance_path(suite, split)
             path.write_text(
                 "".join(json.dumps(i, sort_keys=True) + "\n" for i in generate_instances(suite, split, seed))
             )
@@ -111,7 +111,7 @@ def load_instances(suite: str, split: str = "test") -> list[dict[str, Any]]:
     """
     if split not in SPLITS:
         raise ValueError(f"split {split!r} is not one of {', '.join(SPLITS)}")
-    path = _path(suite, split)
+    path = instance_path(suite, split)
     if not path.exists():
         raise FileNotFoundError(f"{path} is missing; run `b2ff make-instances`")
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]

@@ -25,7 +25,8 @@ import numpy as np
 from tqdm import tqdm
 
 from b2ff_gym.failures import parse_failure
-from b2ff_gym.instances import INSTANCE_DIR, INSTANCE_SEED, SPLITS, TEST_POOL_FRACTION, _path, generate_instances
+from b2ff_gym.instances import INSTANCE_DIR, INSTANCE_SEED, SPLITS, TEST_POOL_FRACTION, generate_instances
+from b2ff_gym.instances import instance_path as _path
 from b2ff_gym.suites import SUITES, get_suite, task_meta
 
 MAX_ROUNDS = 8  # replacement candidates per slot before the slot is reported unfilled
