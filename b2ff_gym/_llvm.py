@@ -1,4 +1,4 @@
-"""One process, two LLVMs: load triton's before Mesa's, or importing torch._dynamo later segfaults (issue 17).
+"""One process, two LLVMs: load triton's before Mesa's, or importing torch._dynamo later segfaults.
 
 Headless rendering goes through Mesa (EGL llvmpipe, or OSMesa), whose driver loader opens its LLVM
 with ``RTLD_GLOBAL``. ``import mujoco`` with ``MUJOCO_GL=egl`` already does (it opens the EGL display).

@@ -1,4 +1,4 @@
-"""Scripted demonstrations: ``b2ff collect-demos`` and ``b2ff render-demos`` (issue 3, section 4).
+"""Scripted demonstrations: ``b2ff collect-demos`` and ``b2ff render-demos`` (paper App. E).
 
 Layout (robomimic / LIBERO-like), one file per suite, ``<out>/<suite>.hdf5``::
 
@@ -30,6 +30,7 @@ import numpy as np
 from tqdm import tqdm
 
 from b2ff_gym.jobs import JobPool, run_jobs
+from b2ff_gym.render import render_camera
 from b2ff_gym.suites import get_suite, num_tasks, task_meta
 
 
@@ -422,7 +423,7 @@ def render_demos(cfg: RenderConfig) -> list[Path]:
                             sim.set_state_from_flattened(states[t])
                             sim.forward()
                             for c in cfg.cameras:
-                                frames[c].append(env._render_camera(c))
+                                frames[c].append(render_camera(env, c))
                         for c in cfg.cameras:
                             g.create_dataset(f"obs/{c}_image", data=np.asarray(frames[c]), compression="gzip")
 

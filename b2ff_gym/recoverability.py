@@ -1,4 +1,4 @@
-"""Which held-out instances are *recoverable*: the scripted expert still completes the task (issue 3, sec. 3).
+"""Which held-out instances are *recoverable*: the scripted expert still completes the task (paper App. E).
 
 Paper Sec. 4.1 evaluates only recoverable failures ("the task remains physically feasible"). Our
 checkable definition: run the privileged expert nominally, inject the instance's failure at its step
@@ -22,7 +22,14 @@ from typing import Any
 import numpy as np
 
 from b2ff_gym.failures import parse_failure
-from b2ff_gym.instances import INSTANCE_DIR, INSTANCE_SEED, SPLITS, TEST_POOL_FRACTION, _path, generate_instances
+from b2ff_gym.instances import (
+    INSTANCE_DIR,
+    INSTANCE_SEED,
+    SPLITS,
+    TEST_POOL_FRACTION,
+    generate_instances,
+    instance_path,
+)
 from b2ff_gym.jobs import load_done, run_jobs
 from b2ff_gym.suites import SUITES, get_suite, task_meta
 
@@ -56,12 +63,12 @@ def candidate(base: dict[str, Any], k: int, r: int, seed: int = INSTANCE_SEED) -
     suite_idx = list(SUITES).index(spec.name)
     rng = np.random.default_rng([seed, suite_idx, list(SPLITS).index(base["split"]), k, r])
     ftype, fbin = base["failure"]["type"], base["failure"]["bin"]
-    from b2ff_gym.env import _goal_objects
     from b2ff_gym.failures import OBJECT_TYPES
+    from b2ff_gym.inject import goal_objects
     from b2ff_gym.suites import num_tasks
 
     tasks = [
-        t for t in range(num_tasks(spec.name)) if ftype not in OBJECT_TYPES or _goal_objects(task_meta(spec.name, t))
+        t for t in range(num_tasks(spec.name)) if ftype not in OBJECT_TYPES or goal_objects(task_meta(spec.name, t))
     ]
     task_id = tasks[(tasks.index(base["task_id"]) + r) % len(tasks)] if base["task_id"] in tasks else tasks[0]
     n_init = task_meta(spec.name, task_id)["n_init_states"]
@@ -211,7 +218,7 @@ def label_instances(cfg: LabelConfig) -> dict[str, Any]:
                         rows.append({**base[k], "recoverable": False})
                     else:
                         rows.append(c)
-                _path(suite, split).write_text("".join(json.dumps(x, sort_keys=True) + "\n" for x in rows))
+                instance_path(suite, split).write_text("".join(json.dumps(x, sort_keys=True) + "\n" for x in rows))
     if cfg.write:
         p = INSTANCE_DIR / "acceptance.json"
         old = json.loads(p.read_text()) if p.exists() else {}

@@ -1,4 +1,4 @@
-"""Rendering and torch training in one process, with PyPI's CUDA torch build (issue 17, defect 3).
+"""Rendering and torch training in one process, with PyPI's CUDA torch build.
 
     # a venv that ignores the local CPU wheel, as a new user's machine would have (about 7 GB):
     env -u PIP_FIND_LINKS PIP_CONFIG_FILE=/dev/null python3 -m venv /tmp/venv_cuda

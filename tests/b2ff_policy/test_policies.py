@@ -1,4 +1,4 @@
-"""Plug-in policies (issue 17): specs, the registry, entry points, declared Protocols, what the harness
+"""Plug-in policies: specs, the registry, entry points, declared Protocols, what the harness
 does with them, and the defects found when an outside policy was wrapped. Fake env and policies only."""
 
 from __future__ import annotations
@@ -242,7 +242,7 @@ def test_milestone_nbytes_counts_images_and_dict_payloads():
 
 
 def test_rules_that_need_the_policy_are_bound_once_at_creation(monkeypatch):
-    """The binding step for the learned selector / calibrated triggers of later issues."""
+    """The binding step (registry.Binds): a rule bound to the run's policy and suite before any episode."""
     from b2ff_policy import rules
 
     bound = []
