@@ -15,6 +15,7 @@ from b2ff_policy.display import ShowBankConfig
 from b2ff_policy.leaderboard import LEADERBOARD_PRESETS, LeaderboardConfig
 from b2ff_policy.reference.dagger import DaggerConfig, TakeoverConfig
 from b2ff_policy.reference.train import TrainConfig
+from b2ff_policy.selector.labels import LabelsConfig
 
 COMMANDS: dict[str, Command] = {
     **GYM_COMMANDS,
@@ -23,6 +24,7 @@ COMMANDS: dict[str, Command] = {
     "dagger": (DaggerConfig, "b2ff_policy.reference.dagger:run_dagger"),
     "show-bank": (ShowBankConfig, "b2ff_policy.display:show_bank"),
     "leaderboard": (LeaderboardConfig, "b2ff_policy.leaderboard:run_leaderboard"),
+    "collect-labels": (LabelsConfig, "b2ff_policy.selector.labels:collect_labels"),
 }
 PRESETS = {**GYM_PRESETS, "leaderboard": LEADERBOARD_PRESETS}
 

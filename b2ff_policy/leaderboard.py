@@ -268,7 +268,10 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
             ctx = r.pop("_context", None)
             if ctx is not None:
                 inst = meta_by_id[r["instance"]]
+                key = (r["policy"], r["instance"], "no-fix", r["seed"])  # the same context without a fix
+                nofix = next((x for x in rows if _key(x) == key), None) or done.get(key)
                 attrs = {
+                    "no_fix_success": "" if nofix is None else bool(nofix["success"]),
                     "instance": r["instance"],
                     "suite": r["suite"],
                     "task_id": r["task_id"],

@@ -1,0 +1,87 @@
+"""``b2ff collect-labels``: the selector's counterfactual recovery groups (paper App. D.3).
+
+One group per *recovery context* (an instance whose trigger fired): o_f, H_f, C_f and their frozen
+``encode`` features, each candidate's success when held for the W action-only chunks and then run
+nominally (the candidate oracle's branches, shared-prefix), and the ``no-fix`` outcome of the same
+context. It is the leaderboard run with the rules ``no-fix`` and ``oracle`` on a split (``train`` by
+default; ``test`` for evaluation only), so it resumes, fingerprints the policy and runs on the same
+pool and episode loop:
+
+    b2ff collect-labels --policy reference --split train --out runs/labels/train
+
+Writes ``<out>/oracle_<suite>_<split>.hdf5`` (``b2ff_policy.oracle_data``: one group per context,
+attrs with instance id, failure type and bin, policy fingerprint, ``no_fix_success``),
+``<out>/episodes.jsonl`` and ``<out>/labels.md`` / ``labels.json`` (contexts and label mix per suite).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+import tyro
+
+from b2ff_policy.harness import EvalConfig
+from b2ff_policy.leaderboard import LeaderboardConfig
+
+LABEL_RULES = ("no-fix", "oracle")
+
+
+@dataclasses.dataclass(frozen=True)
+class LabelsConfig:
+    """Collect the selector's counterfactual labels (paper App. D.3): no-fix and every candidate per context."""
+
+    board: Annotated[LeaderboardConfig, tyro.conf.arg(name="")] = LeaderboardConfig(
+        split="train", n=0, qualitative=0, eval=EvalConfig(rules=LABEL_RULES), out=Path("runs/labels/train")
+    )
+
+
+def collect_labels(cfg: LabelsConfig) -> dict[str, Any]:
+    """Run (or resume) the label board and write the per-suite label report; returns it."""
+    from b2ff_policy.leaderboard import run_leaderboard
+    from b2ff_policy.oracle_data import label_mix, load_oracle_dataset
+
+    board = cfg.board
+    missing = [r for r in LABEL_RULES if r not in board.eval.rule_names()]
+    if missing:
+        raise ValueError(f"labels need the rules {', '.join(LABEL_RULES)}; --rules lacks {', '.join(missing)}")
+    summary = run_leaderboard(board)
+    report: dict[str, Any] = {"split": board.split, "policies": summary["policies"], "suites": {}}
+    for s in summary["suites"]:
+        path = board.out / f"oracle_{s}_{board.split}.hdf5"
+        samples = load_oracle_dataset(path) if path.exists() else []
+        ids = {x["attrs"]["instance"] for x in samples}
+        nofix = [bool(x["attrs"]["no_fix_success"]) for x in samples if x["attrs"].get("no_fix_success") != ""]
+        report["suites"][s] = {
+            "instances": summary["instances"][s],
+            "contexts": len(samples),  # the trigger fired, C_f is not empty
+            "trigger_fired": len(ids) / summary["instances"][s] if summary["instances"][s] else 0.0,
+            "label_mix": label_mix(samples),
+            "no_fix_success": sum(nofix) / len(nofix) if nofix else None,
+            "candidates_per_context": sum(len(x["labels"]) for x in samples) / len(samples) if samples else 0.0,
+            "file": str(path),
+        }
+    (board.out / "labels.json").write_text(json.dumps(report, indent=1) + "\n")
+    text = _markdown(report)
+    (board.out / "labels.md").write_text(text)
+    print(text)
+    return report
+
+
+def _markdown(report: dict[str, Any]) -> str:
+    lines = [
+        f"# Counterfactual recovery labels — `{report['split']}` split",
+        "",
+        "| suite | instances | contexts (trigger fired) | all-fail | all-success | mixed | no-fix success | |C_f| |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for s, r in report["suites"].items():
+        m = r["label_mix"]
+        nf = "-" if r["no_fix_success"] is None else f"{100 * r['no_fix_success']:.1f}%"
+        lines.append(
+            f"| {s} | {r['instances']} | {r['contexts']} ({100 * r['trigger_fired']:.0f}%) | {m['all-fail']} | "
+            f"{m['all-success']} | {m['mixed']} | {nf} | {r['candidates_per_context']:.2f} |"
+        )
+    return "\n".join(lines) + "\n"
