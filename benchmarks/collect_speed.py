@@ -1,13 +1,14 @@
-"""Demo-collection speed (issue 3, section 5).
+"""Demo-collection speed of ``b2ff collect-demos``.
 
-    python benchmarks/collect_speed.py
+    python benchmarks/collect_speed.py [--publish]
 
 1. Sim steps/s of one collection worker (expert + recording, ``collect_episode``) against the raw
    LIBERO env replaying the same executed actions (target >= 0.85x).
 2. 1 -> 2 workers: wall time of ``collect_demos`` for the same demos (target >= 1.8x).
 3. An estimate of 50 demos x 40 tasks from (2) and the per-episode times of
    ``runs/bench/expert_success.jsonl`` if it exists.
-Writes ``runs/bench/collect_speed.json``.
+Writes ``runs/bench/collect_speed.json``; with ``--publish`` appends a table, with the command and date, to
+``benchmarks/results/collect_speed.md``.
 """
 
 from __future__ import annotations
@@ -15,11 +16,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import tyro
+from _publish import publish  # benchmarks/_publish.py
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,6 +32,7 @@ class Args:
     episodes: int = 6  # episodes for the per-worker measurement
     scaling_demos: int = 8  # demos per run of the 1 vs 2 worker comparison
     out: Path = Path("runs/bench/collect_speed.json")
+    publish: bool = False  # append a table to benchmarks/results/collect_speed.md
 
 
 def main(args: Args) -> None:
@@ -108,6 +112,11 @@ def main(args: Args) -> None:
         )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=1) + "\n")
+    if args.publish:
+        lines = [f"- {args.suite} task {args.task_id}", "", "| measure | value |", "|---|---|"]
+        lines += [f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in res.items()]
+        path = publish("collect_speed", "\n".join(lines), sys.argv)
+        print(f"appended to {path}")
 
 
 if __name__ == "__main__":

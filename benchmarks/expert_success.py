@@ -1,20 +1,25 @@
-"""Scripted-expert success per LIBERO task over its init states (issue 3, section 2).
+"""Scripted-expert success per LIBERO task over its init states (the expert that decides which failures
+are recoverable, paper Sec. 4.1, App. E).
 
     python benchmarks/expert_success.py                       # all 40 tasks x 50 init states
     python benchmarks/expert_success.py --suites Goal --tasks 0 7 --n-init 10
+    python benchmarks/expert_success.py --suites Goal --tasks 3 --publish   # + benchmarks/results/expert_success.md
 
 Each episode is one JSONL line in ``runs/bench/expert_success.jsonl`` (resumable: finished
-(suite, task, init) triples are skipped); the per-task table is printed and written as markdown.
+(suite, task, init) triples are skipped); the per-task table is printed and written as markdown, and with
+``--publish`` appended, with the command and date, to ``benchmarks/results/expert_success.md``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
 import tyro
+from _publish import publish  # benchmarks/_publish.py
 
 from b2ff_gym.jobs import load_done, run_jobs
 
@@ -30,6 +35,7 @@ class Args:
     # tabulate a clean collection instead of running: `b2ff collect-demos` pass 0 runs the same noise-free
     # expert on init states 0..n-1 in order, so its sidecars are this sweep (no episode is run twice)
     from_demos: Path | None = None
+    publish: bool = False  # append the table to benchmarks/results/expert_success.md
 
 
 def _run_task(job: tuple[str, int, list[int]]) -> list[dict]:
@@ -124,6 +130,8 @@ def _table(args: Args, done: dict) -> None:
     table = "\n".join(lines)
     print(table)
     args.table.write_text(table + "\n")
+    if args.publish:
+        print(f"appended to {publish('expert_success', table, sys.argv)}")
 
 
 if __name__ == "__main__":

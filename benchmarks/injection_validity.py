@@ -1,23 +1,27 @@
-"""Inject every committed instance under a hold-still policy; measure the validity guard.
+"""Inject every committed instance under a hold-still policy; measure the validity guard (paper App. E).
 
-    .venv/bin/python benchmarks/injection_validity.py [--suites Goal Object] [--splits test train]
+    .venv/bin/python benchmarks/injection_validity.py [--suites Goal Object] [--splits test train] [--publish]
 
 Per instance: whether a valid perturbation was found, after how many rejected directions, and the
 applied value. Writes one JSONL record per instance (resumable: finished ids are skipped) and
-prints acceptance per suite / type / bin. The policy holds still, so this measures the guard on
-the initial scene; acceptance mid-manipulation is measured with the scripted expert (issue 3).
+prints acceptance per suite / type / bin (``--publish``: also appended, with the command and date, to
+``benchmarks/results/injection_validity.md``). The policy holds still, so this measures the guard on
+the initial scene; acceptance mid-manipulation is measured with the scripted expert
+(``b2ff label-instances``, ``b2ff_gym/data/instances/acceptance.json``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from collections import defaultdict
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+from _publish import publish  # benchmarks/_publish.py
 from tqdm import tqdm
 
 import b2ff_gym
@@ -31,6 +35,7 @@ def main() -> None:
     p.add_argument("--suites", nargs="+", default=list(b2ff_gym.SUITES))
     p.add_argument("--splits", nargs="+", default=list(SPLITS))
     p.add_argument("--out", type=Path, default=Path("runs/bench/injection_validity.jsonl"))
+    p.add_argument("--publish", action="store_true", help="append the table to benchmarks/results/")
     args = p.parse_args()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     done = set()
@@ -66,23 +71,27 @@ def main() -> None:
                 f.write(json.dumps(rec) + "\n")
                 f.flush()
         env.close()
-    summarize(args.out)
+    table = summarize(args.out)
+    if args.publish:
+        print(f"appended to {publish('injection_validity', table, sys.argv)}")
 
 
-def summarize(path: Path) -> None:
+def summarize(path: Path) -> str:
+    """Print and return the acceptance table per suite / type / bin."""
     recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     table: dict[tuple, list] = defaultdict(list)
     for r in recs:
         table[(r["suite"], r["type"], r["bin"])].append(r)
-    print("| suite | type | bin | n | injected | first try | mean rejected |")
-    print("|---|---|---|---|---|---|---|")
+    lines = ["| suite | type | bin | n | injected | first try | mean rejected |", "|---|---|---|---|---|---|---|"]
     for key in sorted(table):
         rs = table[key]
         inj = sum(r["injected"] for r in rs)
         first = sum(r["injected"] and r["rejected_directions"] == 0 for r in rs)
         rej = np.mean([r["rejected_directions"] for r in rs])
         share = f"{inj} ({100 * inj / len(rs):.0f} %)"
-        print(f"| {key[0]} | {key[1]} | {key[2]} | {len(rs)} | {share} | {first} | {rej:.2f} |")
+        lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {len(rs)} | {share} | {first} | {rej:.2f} |")
+    print("\n".join(lines))
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

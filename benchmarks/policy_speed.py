@@ -1,9 +1,11 @@
-"""Per-call CPU latency of a foresight policy (issue 4, section 4): predict, act, imagine, encode, and a
-12-milestone familiar-future bank (paper: joint 7.47 s, action-only 2.15 s, bank 190 s on a GPU).
+"""Per-call CPU latency of a foresight policy: predict, act, imagine, encode, and a 12-milestone
+familiar-future bank (paper App. D, "Selector Cost and Test-Time Overhead": joint 7.47 s, action-only
+2.15 s, bank 190 s on a GPU).
 
-    python benchmarks/policy_speed.py --suite Object --policy reference
+    python benchmarks/policy_speed.py --suite Object --policy reference [--publish]
 
-Observations come from a real env reset (no renderer). Writes ``runs/bench/policy_speed.json``.
+Observations come from a real env reset (no renderer). Writes ``runs/bench/policy_speed.json``; with
+``--publish`` appends a table, with the command and date, to ``benchmarks/results/policy_speed.md``.
 """
 
 from __future__ import annotations
@@ -11,10 +13,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import statistics
+import sys
 import time
 from pathlib import Path
 
 import tyro
+from _publish import publish  # benchmarks/_publish.py
 
 
 @dataclasses.dataclass(frozen=True)
@@ -26,6 +30,7 @@ class Args:
     bank_size: int = 12  # M (paper Sec. 4.1)
     threads: int = 1  # torch CPU threads
     out: Path = Path("runs/bench/policy_speed.json")
+    publish: bool = False  # append a table to benchmarks/results/policy_speed.md
 
 
 def _time(fn, repeats: int) -> dict[str, float]:
@@ -74,6 +79,22 @@ def main(args: Args) -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=1) + "\n")
     print(json.dumps(res, indent=1))
+    if args.publish:
+        print(f"appended to {publish('policy_speed', _markdown(res), sys.argv)}")
+
+
+def _markdown(res: dict) -> str:
+    lines = [
+        f"- policy `{res['policy']}` (fingerprint `{res['policy_sha']}`), {res['threads']} torch thread(s); "
+        f"milestone {res['milestone_bytes']} bytes, bank {res['bank_bytes']} bytes",
+        "",
+        "| call | median ms | p90 ms |",
+        "|---|---|---|",
+    ]
+    for k, v in res.items():
+        if isinstance(v, dict):
+            lines.append(f"| {k} | {v['median_ms']} | {v['p90_ms']} |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

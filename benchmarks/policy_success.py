@@ -1,21 +1,25 @@
-"""A policy's nominal success per LIBERO task over its init states (issue 4, section 3).
+"""A policy's nominal success per LIBERO task over its init states (standard LIBERO, paper Sec. 4.1).
 
     python benchmarks/policy_success.py --suites Object                      # 10 tasks x 50 init states
     python benchmarks/policy_success.py --suites Object --tasks 0 --n-init 10 \
         --policy "reference,checkpoint=runs/policy/{suite}"
+    python benchmarks/policy_success.py --suites Goal --publish    # + benchmarks/results/policy_success.md
 
-Standard (un-injected) LIBERO ids, joint mode only (no recovery). One JSONL line per episode in
+Standard (un-injected) LIBERO ids, joint mode of Eq. (1) only (no recovery). One JSONL line per episode in
 ``runs/bench/policy_success.jsonl`` (resumable: finished (policy, suite, task, init) are skipped);
-the per-task table with per-suite means is printed and written as markdown.
+the per-task table with per-suite means is printed and written as markdown, and with ``--publish``
+appended, with the command, date and policy fingerprints, to ``benchmarks/results/policy_success.md``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 from pathlib import Path
 
 import tyro
+from _publish import publish  # benchmarks/_publish.py
 
 from b2ff_gym.jobs import load_done, run_jobs
 
@@ -29,6 +33,7 @@ class Args:
     workers: int = 2  # processes (one env each)
     out: Path = Path("runs/bench/policy_success.jsonl")  # per-episode results (resumable)
     table: Path = Path("runs/bench/policy_success.md")  # per-task markdown table
+    publish: bool = False  # append the table to benchmarks/results/policy_success.md
 
 
 def _run_task(job: tuple[str, str, int, list[int]]) -> list[dict]:
@@ -87,7 +92,7 @@ def main(args: Args) -> None:
     total = sum(len(j[3]) for j in jobs)
     run_jobs(args.out, _run_task, jobs, total, workers=args.workers, desc="policy episodes", key=_key, done=done)
     lines = ["| suite | task | instruction | success | episodes | mean steps |", "|---|---|---|---|---|---|"]
-    means = []
+    means, prints = [], []
     for s in args.suites:
         name = get_suite(s).name
         ckpt = spec.label(name)
@@ -104,12 +109,17 @@ def main(args: Args) -> None:
         if suite_rows:
             sr = sum(r["success"] for r in suite_rows) / len(suite_rows)
             means.append(sr)
+            shas = ", ".join(sorted({r.get("policy_sha", "?") for r in suite_rows}))
+            prints.append(f"- {s}: `{ckpt}`, fingerprint `{shas}`")
             lines.append(f"| **{s}** | all | suite mean | **{sr:.1%}** | {len(suite_rows)} | |")
     if means:
         lines.append(f"| **all** | | mean over suites | **{sum(means) / len(means):.1%}** | | |")
     table = "\n".join(lines)
     print(table)
     args.table.write_text(table + "\n")
+    if args.publish:
+        path = publish("policy_success", "\n".join([*prints, "", table]), sys.argv)
+        print(f"appended to {path}")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Speed of the B2FF machinery (issue 5, sec. 7), CPU:
+"""Speed of the B2FF machinery, CPU (paper App. D, "Selector Cost and Test-Time Overhead"):
 
 - wrapper overhead per chunk: ``RecoveryWrapper.step`` (nominal) vs ``policy.predict`` directly;
 - per trigger: candidate construction (with tail extension) + each rule's ``select``;
@@ -8,6 +8,7 @@
 
     python benchmarks/recovery_speed.py                     # writes runs/bench/recovery_speed.json
     python benchmarks/recovery_speed.py --throughput-n 0    # skip the (minutes-long) throughput part
+    python benchmarks/recovery_speed.py --publish           # + a table in benchmarks/results/recovery_speed.md
 
 Observations come from a real Object env (no renderer); the reference policy is the shipped one.
 """
@@ -18,11 +19,13 @@ import dataclasses
 import json
 import shutil
 import statistics
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import tyro
+from _publish import publish  # benchmarks/_publish.py
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,6 +34,7 @@ class Args:
     repeats: int = 300  # timed calls per measurement
     throughput_n: int = 6  # instances per throughput run (0: skip)
     out: Path = Path("runs/bench/recovery_speed.json")
+    publish: bool = False  # append a table to benchmarks/results/recovery_speed.md
 
 
 def _time(fn, repeats: int) -> dict[str, float]:
@@ -134,6 +138,27 @@ def main(args: Args) -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=1) + "\n")
     print(json.dumps(res, indent=1))
+    if args.publish:
+        print(f"appended to {publish('recovery_speed', _markdown(res), sys.argv)}")
+
+
+def _markdown(res: dict) -> str:
+    lines = [f"- policy `{res['policy']}` on Object, {res['torch_threads']} torch thread", ""]
+    lines += ["| measurement | median ms | p90 ms |", "|---|---|---|"]
+    for part in ("per_chunk", "per_trigger"):
+        for k, v in res[part].items():
+            if isinstance(v, dict):
+                lines.append(f"| {k} | {v['median_ms']} | {v['p90_ms']} |")
+    lines.append(f"| wrapper overhead per chunk | {res['per_chunk']['overhead_ms']} | |")
+    if "throughput" in res:
+        lines += ["", "| throughput | instances x rules | wall s | instances/h | sim steps executed / independent |"]
+        lines.append("|---|---|---|---|---|")
+        for k, v in res["throughput"].items():
+            st = v["sim_steps"]
+            steps = f"{st['executed']:,} / {st['independent']:,}"
+            runs = f"{v['instances']} x {v['rules']}"
+            lines.append(f"| {k} | {runs} | {v['wall_s']} | {v['instances_per_hour']} | {steps} |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
