@@ -155,6 +155,7 @@ def test_real_short_leaderboard_run_and_resume(tmp_path):
     assert fc["success"] == o["labels"][o["candidate_indices"].index(fc["chosen_index"])]
     samples = load_oracle_dataset(tmp_path / "oracle_Object_test.hdf5")
     assert len(samples) == 1 and sum(label_mix(samples).values()) == 1
+    assert bool(samples[0]["attrs"]["no_fix_success"]) == rows["no-fix"]["success"]  # the same context, no fix
     q = sm["qualitative"][0]
     assert all(v["matches_leaderboard"] for v in q["videos"])  # the rendered replay is the same episode
     assert (tmp_path / q["filmstrip"]).exists() and all(
@@ -185,3 +186,12 @@ def test_resuming_into_rows_without_a_fingerprint_is_refused(tmp_path):
     with pytest.raises(ValueError, match="without a fingerprint"):
         _check_fingerprint(done, PolicySpec.parse("reference"), "Object", "reference", {"i0"}, tmp_path / "e.jsonl")
     _check_fingerprint(done, PolicySpec.parse("reference"), "Object", "reference", {"other"}, tmp_path / "e.jsonl")
+
+
+def test_collect_labels_needs_the_no_fix_and_oracle_rules(tmp_path):
+    from b2ff_policy.selector.labels import LabelsConfig, collect_labels
+
+    board = LeaderboardConfig(out=tmp_path, eval=EvalConfig(rules=("no-fix", "random")))
+    with pytest.raises(ValueError, match="lacks oracle"):
+        collect_labels(LabelsConfig(board=board))
+    assert LabelsConfig().board.split == "train" and LabelsConfig().board.eval.rule_names() == ("no-fix", "oracle")
