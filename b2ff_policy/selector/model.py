@@ -1,0 +1,176 @@
+"""The recoverability-aware selector F_phi (paper Sec. 3.3, App. C), in torch.
+
+Inputs are the frozen policy's ``encode`` features (D = ``feature_dim``, in place of the paper's
+2900-d proxy-VQ): o_f (B, D), H_f (B, H, D) with a validity mask, C_f (B, C, D) with a validity mask.
+
+    step projector    h_x = g_step(z(x)):  LN(D) -> Linear(D, 512) -> GELU -> Linear(512, 256) -> GELU
+    pair projector    p_x = g_pair([h_o; h_x]):  LN(512) -> Linear(512, 512) -> GELU -> Linear(512, 256) -> GELU
+    context encoder   16 learnable latents cross-attend to the history pair tokens, then 2 latent
+                      self-attention blocks (8 heads, dropout 0.1, MLP ratio 4)
+    candidate encoder 2 x (candidate self-attention, then candidates -> latents cross-attention)
+    score head        s_i = Linear(LN(r_i)); padded slots get -1e9 (App. C.3); two critic heads Q_1, Q_2
+                      of the same form for the one-step actor-critic stage (App. D.5)
+
+One selector serves several suites: the first layer of the step projector (its LN and Linear(D, 512))
+is per suite (``input_dims``: feature dims differ between suites' policies), the rest is shared.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import torch
+from torch import nn
+
+NEG = -1e9  # the logit of an invalid / padded candidate slot (App. C.3)
+
+
+@dataclasses.dataclass(frozen=True)
+class SelectorConfig:
+    """Selector architecture (paper App. C defaults)."""
+
+    input_dims: tuple[tuple[str, int], ...] = (("Object", 64),)  # (suite, D of its policy's encode)
+    step_hidden: int = 512  # g_step's hidden width
+    width: int = 256  # every hidden state
+    latents: int = 16  # context latent slots
+    heads: int = 8
+    dropout: float = 0.1
+    mlp_ratio: float = 4.0
+    context_blocks: int = 2  # latent self-attention blocks after the cross-attention
+    candidate_blocks: int = 2  # (self-attention, cross-attention to the latents) pairs
+    # a learned embedding of each candidate's offset delta, added to its pair token (the paper does not
+    # say whether candidates know their offset; off = the paper's architecture as written)
+    offset_embedding: bool = False
+    offsets: tuple[int, ...] = (-1, 0, 1, 2, 4)  # Delta, for the offset embedding's index
+
+    def dims(self) -> dict[str, int]:
+        return dict(self.input_dims)
+
+
+class _Block(nn.Module):
+    """Pre-norm attention block: x + Attn(LN(x), LN(kv)), then x + MLP(LN(x))."""
+
+    def __init__(self, cfg: SelectorConfig, cross: bool) -> None:
+        super().__init__()
+        w = cfg.width
+        self.cross = cross
+        self.norm_q = nn.LayerNorm(w)
+        self.norm_kv = nn.LayerNorm(w) if cross else None
+        self.attn = nn.MultiheadAttention(w, cfg.heads, dropout=cfg.dropout, batch_first=True)
+        self.norm_mlp = nn.LayerNorm(w)
+        hidden = int(w * cfg.mlp_ratio)
+        self.mlp = nn.Sequential(
+            nn.Linear(w, hidden), nn.GELU(), nn.Dropout(cfg.dropout), nn.Linear(hidden, w), nn.Dropout(cfg.dropout)
+        )
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor, kv: torch.Tensor | None = None, kv_valid: torch.Tensor | None = None):
+        q = self.norm_q(x)
+        k = self.norm_kv(kv) if self.cross else q
+        pad = None if kv_valid is None else ~kv_valid  # True = ignore
+        a, _ = self.attn(q, k, k, key_padding_mask=pad, need_weights=False)
+        x = x + self.drop(a)
+        return x + self.mlp(self.norm_mlp(x))
+
+
+def _head(width: int) -> nn.Sequential:
+    return nn.Sequential(nn.LayerNorm(width), nn.Linear(width, 1))
+
+
+class Selector(nn.Module):
+    """F_phi(c_i | o_f, H_f, C_f): a recoverability logit per candidate slot (App. C)."""
+
+    def __init__(self, cfg: SelectorConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        w, sh = cfg.width, cfg.step_hidden
+        # step projector: per-suite input layer, shared rest
+        self.step_in = nn.ModuleDict({s: nn.Sequential(nn.LayerNorm(d), nn.Linear(d, sh)) for s, d in cfg.input_dims})
+        self.step_out = nn.Sequential(nn.GELU(), nn.Linear(sh, w), nn.GELU())
+        self.pair = nn.Sequential(
+            nn.LayerNorm(2 * w), nn.Linear(2 * w, 2 * w), nn.GELU(), nn.Linear(2 * w, w), nn.GELU()
+        )
+        self.latents = nn.Parameter(torch.randn(cfg.latents, w) * 0.02)
+        self.context_in = _Block(cfg, cross=True)
+        self.context = nn.ModuleList([_Block(cfg, cross=False) for _ in range(cfg.context_blocks)])
+        self.cand_self = nn.ModuleList([_Block(cfg, cross=False) for _ in range(cfg.candidate_blocks)])
+        self.cand_cross = nn.ModuleList([_Block(cfg, cross=True) for _ in range(cfg.candidate_blocks)])
+        self.score = _head(w)
+        self.critics = nn.ModuleList([_head(w), _head(w)])
+        # last, so the other weights are initialised alike with or without it; zero: starts as the paper's
+        self.offset = nn.Embedding(len(cfg.offsets), w) if cfg.offset_embedding else None
+        if self.offset is not None:
+            nn.init.zeros_(self.offset.weight)
+
+    # -------------------------------------------------------------- projectors (stage 1 trains these)
+    def step(self, suite: str, z: torch.Tensor) -> torch.Tensor:
+        """h_x = g_step(z(x)): (..., D) -> (..., 256)."""
+        if suite not in self.step_in:
+            raise ValueError(f"this selector has no input layer for suite {suite!r}; it has {', '.join(self.step_in)}")
+        return self.step_out(self.step_in[suite](z))
+
+    def pair_tokens(self, h_o: torch.Tensor, h_x: torch.Tensor) -> torch.Tensor:
+        """p_x = g_pair([h_o; h_x]): (B, 256), (B, N, 256) -> (B, N, 256)."""
+        return self.pair(torch.cat([h_o[:, None].expand_as(h_x), h_x], dim=-1))
+
+    # -------------------------------------------------------------- the selector
+    def represent(
+        self,
+        suite: str,
+        obs: torch.Tensor,
+        history: torch.Tensor,
+        history_valid: torch.Tensor,
+        candidates: torch.Tensor,
+        candidate_valid: torch.Tensor,
+        offset_index: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """r_i: (B, C, 256) candidate representations under the recovery context. Padded slots (history
+        or candidates) are zeroed first, so whatever they hold never reaches a valid slot."""
+        history = history.masked_fill(~history_valid[..., None], 0.0)
+        candidates = candidates.masked_fill(~candidate_valid[..., None], 0.0)
+        h_o = self.step(suite, obs)
+        p_h = self.pair_tokens(h_o, self.step(suite, history))
+        q = self.pair_tokens(h_o, self.step(suite, candidates))
+        if self.offset is not None:
+            if offset_index is None:
+                raise ValueError("this selector embeds candidate offsets: pass offset_index")
+            q = q + self.offset(offset_index.clamp(min=0))
+        lat = self.context_in(self.latents.expand(obs.shape[0], -1, -1), p_h, history_valid)
+        for blk in self.context:
+            lat = blk(lat)
+        for s_blk, c_blk in zip(self.cand_self, self.cand_cross, strict=True):
+            q = _self_masked(s_blk, q, candidate_valid)
+            q = c_blk(q, lat)
+        return q
+
+    def forward(self, suite: str, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Scores (B, C) with padded slots at -1e9, and the two critics' (B, C) values."""
+        r = self.represent(
+            suite,
+            batch["obs"],
+            batch["history"],
+            batch["history_valid"],
+            batch["candidates"],
+            batch["candidate_valid"],
+            batch.get("offset_index"),
+        )
+        valid = batch["candidate_valid"]
+        scores = self.score(r).squeeze(-1).masked_fill(~valid, NEG)
+        q = [c(r).squeeze(-1).masked_fill(~valid, 0.0) for c in self.critics]
+        return {"scores": scores, "q1": q[0], "q2": q[1]}
+
+
+def _self_masked(blk: _Block, q: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Candidate self-attention with padded slots masked as keys; padded queries are zeroed after."""
+    return blk(q, None, valid).masked_fill(~valid[..., None], 0.0)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def config_dict(cfg: SelectorConfig) -> dict[str, Any]:
+    d = dataclasses.asdict(cfg)
+    d["input_dims"] = [list(x) for x in cfg.input_dims]
+    return d
