@@ -16,6 +16,7 @@ from b2ff_policy.leaderboard import LEADERBOARD_PRESETS, LeaderboardConfig
 from b2ff_policy.reference.dagger import DaggerConfig, TakeoverConfig
 from b2ff_policy.reference.train import TrainConfig
 from b2ff_policy.selector.labels import LabelsConfig
+from b2ff_policy.selector.train import SelectorTrainConfig
 
 COMMANDS: dict[str, Command] = {
     **GYM_COMMANDS,
@@ -25,6 +26,7 @@ COMMANDS: dict[str, Command] = {
     "show-bank": (ShowBankConfig, "b2ff_policy.display:show_bank"),
     "leaderboard": (LeaderboardConfig, "b2ff_policy.leaderboard:run_leaderboard"),
     "collect-labels": (LabelsConfig, "b2ff_policy.selector.labels:collect_labels"),
+    "train-selector": (SelectorTrainConfig, "b2ff_policy.selector.train:train_selector"),
 }
 PRESETS = {**GYM_PRESETS, "leaderboard": LEADERBOARD_PRESETS}
 

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 
 import pytest
@@ -123,3 +125,73 @@ def test_critic_and_actor_losses_against_hand_computation():
     qmin = (0.1, 0.9, 0.5)
     want = 1.5 * sum(p * (0.05 * math.log(p) - q) for p, q in zip(pi, qmin, strict=True))
     assert float(actor_loss(s, q1, q2, v, w, 0.05)) == pytest.approx(want, rel=1e-6)
+
+
+def _fake_labels(path, n=24, d=D, suite="Object", seed=0):
+    """A collect-labels file of ``n`` synthetic groups whose successful candidate is the one nearest o_f."""
+    import numpy as np
+
+    from b2ff_policy.oracle_data import write_sample
+
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        c = 5 if i % 4 else 3
+        obs = rng.normal(size=d).astype(np.float32)
+        cands = rng.normal(size=(c, d)).astype(np.float32)
+        j = int(rng.integers(c))
+        cands[j] = obs + 0.1 * rng.normal(size=d).astype(np.float32)
+        labels = np.zeros(c, bool)
+        labels[j] = i % 5 != 0  # every fifth group all-fail
+        arrays = {
+            "labels": labels,
+            "candidate_offsets": np.array([-1, 0, 1, 2, 4][:c]),
+            "candidate_encodings": cands,
+            "obs_encoding": obs,
+            "history_encodings": rng.normal(size=(2 + i % 3, d)).astype(np.float32),
+        }
+        attrs = {"instance": f"inst-{i:03d}", "suite": suite, "type": "object_xy", "bin": 1, "policy_sha": "abc"}
+        write_sample(path, f"inst-{i:03d}", 0, arrays, {**attrs, "no_fix_success": bool(i % 3 == 0)})
+
+
+def test_data_split_is_by_instance_and_collate_pads_right_aligned_history(tmp_path):
+    from b2ff_policy.selector.data import collate, load_groups, split_by_instance
+
+    _fake_labels(tmp_path / "oracle_Object_train.hdf5")
+    groups = load_groups([tmp_path / "oracle_Object_train.hdf5"])
+    assert len(groups) == 24 and {g.kind for g in groups} == {"all-fail", "mixed"}
+    tr, va = split_by_instance(groups, 0.25, seed=0)
+    assert {g.instance for g in tr}.isdisjoint({g.instance for g in va}) and len(tr) + len(va) == 24 and va
+    assert split_by_instance(list(reversed(groups)), 0.25, seed=0)[1] == list(reversed(va))  # order-free
+    b = collate(groups[:4])
+    assert b["history"].shape == (4, 4, D) and b["candidates"].shape == (4, 5, D)
+    g0 = groups[0]
+    assert b["history_valid"][0].tolist() == [False] * (4 - len(g0.history)) + [True] * len(g0.history)
+    assert b["candidate_valid"][0].tolist() == [True, True, True, False, False]  # group 0 has 3 candidates
+    with pytest.raises(ValueError, match="one suite"):
+        collate([g0, dataclasses.replace(g0, suite="Goal")])
+
+
+def test_seeded_training_is_bitwise_reproducible_and_the_checkpoint_round_trips(tmp_path):
+    from b2ff_policy.selector.data import collate, load_groups
+    from b2ff_policy.selector.train import SelectorTrainConfig, load_selector, train_selector
+
+    _fake_labels(tmp_path / "labels" / "oracle_Object_train.hdf5")
+    small = SelectorConfig(input_dims=(), width=32, step_hidden=32, heads=4, latents=4)
+    cfg = SelectorTrainConfig(
+        labels=(tmp_path / "labels",), model=small, preset="debug", seeds=(0, 1), out=tmp_path / "a"
+    )
+    a = train_selector(cfg)
+    b = train_selector(dataclasses.replace(cfg, out=tmp_path / "b"))
+    assert (a / "model.safetensors").read_bytes() == (b / "model.safetensors").read_bytes()
+    meta = json.loads((a / "config.json").read_text())
+    assert meta["model"]["input_dims"] == [["Object", D]] and meta["lineage"]["policy_sha"] == {"Object": ["abc"]}
+    assert len(meta["seeds"]) == 2 and len(meta["seeds"][0]["epochs"]["fine"]) == 2
+    model, meta2 = load_selector(a)
+    assert meta2 == meta
+    batch = collate(load_groups([tmp_path / "labels" / "oracle_Object_train.hdf5"])[:3])
+    with torch.no_grad():
+        again = load_selector(a)[0]("Object", batch)["scores"]
+        assert torch.equal(model("Object", batch)["scores"], again)
+    with pytest.raises(ValueError, match="train groups only"):
+        _fake_labels(tmp_path / "oracle_Object_test.hdf5", n=2)
+        train_selector(dataclasses.replace(cfg, labels=(tmp_path / "oracle_Object_test.hdf5",)))
