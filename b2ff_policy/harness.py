@@ -32,7 +32,7 @@ from b2ff_gym.snapshot import find_snapshotable
 from b2ff_policy.protocol import ForesightPolicy, Observation, capabilities, check_observations
 from b2ff_policy.recovery import RecoveryConfig, RecoveryWrapper
 from b2ff_policy.rollout import Episode, EpisodeHooks, check_chunk_length, run_episode, start_episode
-from b2ff_policy.rules import NoFix, SelectionRule, make_rule
+from b2ff_policy.rules import NoFix, SelectionRule, make_rule, rule_options
 from b2ff_policy.triggers import make_trigger
 
 BRANCHING = ("auto", "on", "off")
@@ -47,6 +47,8 @@ class EvalConfig:
     recovery: RecoveryConfig = RecoveryConfig()  # M, Delta, W, history (paper Sec. 4.1)
     seed: int = 0  # the policy's seed and, with the instance id, the rules' rng (rule_seed)
     branching: str = "auto"  # shared-prefix branching: auto (on for a deterministic policy) | on | off
+    # the b2ff rule's selector checkpoint dir (default: the shipped one, if trained for this policy)
+    selector: str | None = None
 
     def rule_names(self) -> tuple[str, ...]:
         from b2ff_policy.rules import RULES
@@ -188,7 +190,8 @@ def run_instance(
     store; it is not JSON.
     """
     bound = {"policy": policy, "suite": instance.get("suite")}
-    rules = {r: make_rule(r, **bound) for r in config.rule_names()}  # unknown names fail before any episode
+    # unknown names fail before any episode
+    rules = {r: make_rule(r, **bound, **rule_options(r, selector=config.selector)) for r in config.rule_names()}
     check_chunk_length(env, policy)
     check_observations(policy, env)
     branched, _ = branching_mode(policy, env, config.branching)
@@ -213,7 +216,8 @@ def run_recovery_episode(env: Any, wrapper: RecoveryWrapper, instance: dict[str,
 
 
 def _unbranched(env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, rule: str, bound: dict) -> dict:
-    w = RecoveryWrapper(policy, make_rule(rule, **bound), make_trigger(config.trigger, **bound), config.recovery)
+    made = make_rule(rule, **bound, **rule_options(rule, selector=config.selector))
+    w = RecoveryWrapper(policy, made, make_trigger(config.trigger, **bound), config.recovery)
     return {**run_recovery_episode(env, w, instance, seed=config.seed), "rule": rule}
 
 

@@ -229,6 +229,7 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     if not suites:
         raise FileNotFoundError("no shipped reference checkpoint: pass --suites and --policy")
     labels = {s: spec.label(s) for s in suites}  # the policy's name in the rows
+    rules, notes = _with_selector(cfg, spec, suites, rules)
     n = per_suite_n(cfg.n, len(suites))
     insts = {s: balanced(load_instances(s, cfg.split), n) for s in suites}
     ecfg = dataclasses.replace(cfg.eval, rules=rules)
@@ -301,7 +302,7 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
         unit="inst",
     )
     wall = time.perf_counter() - t0
-    summary = report(cfg, suites, labels, insts, rules, done, wall_seconds=wall, ran_instances=total)
+    summary = report(cfg, suites, labels, insts, rules, done, wall_seconds=wall, ran_instances=total, notes=notes)
     if cfg.qualitative > 0:
         from b2ff_policy.qualitative import write_qualitative
 
@@ -310,6 +311,32 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
         _write_markdown(cfg, summary)
     print((cfg.out / "leaderboard.md").read_text())
     return summary
+
+
+def _with_selector(
+    cfg: LeaderboardConfig, spec: PolicySpec, suites: list[str], rules: tuple[str, ...]
+) -> tuple[tuple[str, ...], list[str]]:
+    """The ``b2ff`` rule needs a selector trained for this policy on every suite: checked here, before any
+    episode. Asked for by name, a missing one is an error; in the default rule set it is left out with a
+    note (a third-party policy still gets its board)."""
+    from b2ff_policy.policies import make_policy
+    from b2ff_policy.selector.rule import find_selector
+
+    if "b2ff" not in rules:
+        return rules, []
+    why = []
+    for s in suites:
+        try:
+            find_selector(make_policy(spec, s), s, cfg.eval.selector)
+        except ValueError as err:
+            why.append(str(err))
+    if not why:
+        return rules, []
+    if cfg.eval.rules:
+        raise ValueError("; ".join(why))
+    note = f"rule 'b2ff' left out: {why[0]}" + (f" (and {len(why) - 1} more suites)" if len(why) > 1 else "")
+    print(note)
+    return tuple(r for r in rules if r != "b2ff"), [note]
 
 
 def default_suites(spec: PolicySpec) -> list[str]:
@@ -357,6 +384,7 @@ def report(
     *,
     wall_seconds: float = 0.0,
     ran_instances: int = 0,
+    notes: list[str] | None = None,
 ) -> dict[str, Any]:
     """Tables from the finished rows of the selected instances: md, csv, json and the PNG.
 
@@ -416,6 +444,7 @@ def report(
         "sim_steps": {**steps, "saved_fraction": saved},
         "wall_seconds": round(wall_seconds, 1),
         "ran_instances": ran_instances,
+        "notes": list(notes or []),
     }
     (cfg.out / "leaderboard.json").write_text(json.dumps(summary, indent=1, default=str) + "\n")
     _write_csv(cfg, summary)
@@ -459,6 +488,7 @@ def _write_markdown(cfg: LeaderboardConfig, sm: dict[str, Any]) -> None:
         + ".",
         "",
     ]
+    lines += [f"- {x}" for x in sm.get("notes", [])]
     for s in suites:
         un = sm["uninjected"][s]
         if un:

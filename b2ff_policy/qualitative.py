@@ -144,7 +144,7 @@ def write_qualitative(
     from b2ff_policy.policies import make_policy
     from b2ff_policy.protocol import capabilities
     from b2ff_policy.recovery import RecoveryWrapper
-    from b2ff_policy.rules import make_rule
+    from b2ff_policy.rules import make_rule, rule_options
     from b2ff_policy.triggers import make_trigger
 
     qdir = cfg.out / "qualitative"
@@ -177,7 +177,8 @@ def write_qualitative(
                 for r in shown:
                     bound = {"policy": policy, "suite": s}
                     trigger = make_trigger(cfg.eval.trigger, **bound)
-                    w = RecoveryWrapper(policy, make_rule(r, **bound), trigger, cfg.eval.recovery)
+                    rule = make_rule(r, **bound, **rule_options(r, selector=cfg.eval.selector))
+                    w = RecoveryWrapper(policy, rule, trigger, cfg.eval.recovery)
                     ep = record_episode(env, w, inst, cfg.eval.seed)
                     mp4 = qdir / f"{inst['id']}_{r}.mp4"
                     imageio.mimsave(mp4, ep["frames"], fps=20, macro_block_size=1)

@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from b2ff_policy.bank import Candidate
 from b2ff_policy.protocol import ForesightPolicy, JittersMilestones, Milestone, Observation
 from b2ff_policy.registry import bind, create
+from b2ff_policy.selector.rule import B2FFSelector
 
 
 @dataclasses.dataclass
@@ -225,8 +226,18 @@ RULES: dict[str, Any] = {
     "random": RandomCandidate,
     "visual-nearest": VisualNearest,
     "jittered-nominal": JitteredNominal,
+    "b2ff": B2FFSelector,  # the learned selector (Sec. 3.3); bound to a trained selector for the policy
     "oracle": CandidateOracle,  # upper bound, not deployable: last, so tables list it after the rules
 }
+
+
+def rule_options(name: str, **available: Any) -> dict[str, Any]:
+    """The run options (e.g. ``selector``) that rule ``name``'s factory takes, among ``available``
+    (None values left out): the harness passes each rule only what it declares."""
+    import inspect
+
+    params = inspect.signature(RULES[name]).parameters if name in RULES else {}
+    return {k: v for k, v in available.items() if k in params and v is not None}
 
 
 def is_deployable(name: str) -> bool:

@@ -99,6 +99,8 @@ def main(args: Args) -> None:
         per_rule[f"candidates f={f}"] = _time(cands, args.repeats)
     cs = bank.candidates(5, cfg.offsets)
     for name in deployable_rules():
+        if name == "b2ff":  # the learned selector is timed with its selector by benchmarks/selector_speed.py
+            continue
         rule = make_rule(name)
 
         def sel(rule=rule) -> None:

@@ -11,7 +11,7 @@ from b2ff_policy.harness import EvalConfig, run_instance
 from b2ff_policy.rules import deployable_rules
 
 ORACLE = "oracle"
-ONLINE = deployable_rules()
+ONLINE = tuple(r for r in deployable_rules() if r != "b2ff")  # the fixed rules (b2ff: test_selector.py)
 ALL = (ORACLE, *ONLINE)  # the oracle first: the rules after it reuse its candidate branches
 SAME = ("success", "sim_steps", "f", "chosen_offset", "chosen_index", "modes", "injected", "error")
 
@@ -80,7 +80,7 @@ def test_unknown_rule_and_branching_fail_before_running():
     with pytest.raises(ValueError, match="did you mean .fixed-current"):
         run_instance(_env(), DeterministicFake(), fake_instance(), EvalConfig(rules=("fixed-currnet",)))
     with pytest.raises(ValueError, match="branching"):
-        run_instance(_env(), DeterministicFake(), fake_instance(), EvalConfig(branching="sometimes"))
+        run_instance(_env(), DeterministicFake(), fake_instance(), EvalConfig(rules=("no-fix",), branching="sometimes"))
 
 
 def test_the_oracle_is_a_registered_rule_that_only_the_harness_runs():

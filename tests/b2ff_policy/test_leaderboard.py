@@ -195,3 +195,18 @@ def test_collect_labels_needs_the_no_fix_and_oracle_rules(tmp_path):
     with pytest.raises(ValueError, match="lacks oracle"):
         collect_labels(LabelsConfig(board=board))
     assert LabelsConfig().board.split == "train" and LabelsConfig().board.eval.rule_names() == ("no-fix", "oracle")
+
+
+def test_b2ff_is_left_out_with_a_note_without_a_matching_selector_and_an_error_when_asked_for(tmp_path):
+    from b2ff_policy.leaderboard import _with_selector
+    from b2ff_policy.policies import PolicySpec
+    from b2ff_policy.rules import RULES
+
+    spec = PolicySpec.parse("fake_policies:make_fake")  # a third-party policy: no selector trained for it
+    cfg = LeaderboardConfig(out=tmp_path, policy="fake_policies:make_fake")
+    rules, notes = _with_selector(cfg, spec, ["Object"], tuple(RULES))
+    assert "b2ff" not in rules and rules == tuple(r for r in RULES if r != "b2ff")
+    assert len(notes) == 1 and notes[0].startswith("rule 'b2ff' left out:")
+    asked = LeaderboardConfig(out=tmp_path, eval=EvalConfig(rules=("no-fix", "b2ff")))
+    with pytest.raises(ValueError, match="rule 'b2ff'"):
+        _with_selector(asked, spec, ["Object"], ("no-fix", "b2ff"))

@@ -182,7 +182,8 @@ def test_registries_name_the_closest():
         make_rule("fixed-nearr")
     with pytest.raises(ValueError, match="known: controlled, delayed"):
         make_trigger("online")
-    assert "b2ff" not in RULES  # reserved for the learned selector (no placeholder)
+    with pytest.raises(RuntimeError, match="'b2ff' is not bound"):  # the learned selector needs its binding
+        make_rule("b2ff").select(None)
     for name in RULES:
         assert make_rule(name).name == name
     assert deployable_rules() == tuple(n for n in RULES if n != "oracle")

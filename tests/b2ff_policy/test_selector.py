@@ -127,7 +127,7 @@ def test_critic_and_actor_losses_against_hand_computation():
     assert float(actor_loss(s, q1, q2, v, w, 0.05)) == pytest.approx(want, rel=1e-6)
 
 
-def _fake_labels(path, n=24, d=D, suite="Object", seed=0):
+def _fake_labels(path, n=24, d=D, suite="Object", seed=0, sha="abc"):
     """A collect-labels file of ``n`` synthetic groups whose successful candidate is the one nearest o_f."""
     import numpy as np
 
@@ -149,7 +149,7 @@ def _fake_labels(path, n=24, d=D, suite="Object", seed=0):
             "obs_encoding": obs,
             "history_encodings": rng.normal(size=(2 + i % 3, d)).astype(np.float32),
         }
-        attrs = {"instance": f"inst-{i:03d}", "suite": suite, "type": "object_xy", "bin": 1, "policy_sha": "abc"}
+        attrs = {"instance": f"inst-{i:03d}", "suite": suite, "type": "object_xy", "bin": 1, "policy_sha": sha}
         write_sample(path, f"inst-{i:03d}", 0, arrays, {**attrs, "no_fix_success": bool(i % 3 == 0)})
 
 
@@ -195,3 +195,59 @@ def test_seeded_training_is_bitwise_reproducible_and_the_checkpoint_round_trips(
     with pytest.raises(ValueError, match="train groups only"):
         _fake_labels(tmp_path / "oracle_Object_test.hdf5", n=2)
         train_selector(dataclasses.replace(cfg, labels=(tmp_path / "oracle_Object_test.hdf5",)))
+
+
+SMALL = SelectorConfig(input_dims=(), width=32, step_hidden=32, heads=4, latents=4)
+
+
+def _trained(tmp_path, suite="Fake", d=4, sha=None):
+    from fake_policies import DeterministicFake
+
+    from b2ff_policy.policies import fingerprint
+    from b2ff_policy.selector.train import SelectorTrainConfig, train_selector
+
+    sha = sha or fingerprint(DeterministicFake())["sha"]
+    _fake_labels(tmp_path / "labels" / f"oracle_{suite}_train.hdf5", d=d, suite=suite, sha=sha)
+    cfg = SelectorTrainConfig(
+        labels=(tmp_path / "labels",), model=SMALL, preset="debug", seeds=(0,), out=tmp_path / "sel"
+    )
+    return train_selector(cfg)
+
+
+def test_the_b2ff_rule_on_the_fake_env_picks_its_top_score_and_shares_the_oracles_branch(tmp_path):
+    from fake_policies import DeterministicFake, FakeInjectEnv, fake_instance
+
+    from b2ff_policy.harness import EvalConfig, run_instance
+
+    sel = _trained(tmp_path)
+    cfg = EvalConfig(rules=("no-fix", "b2ff", "oracle"), selector=str(sel))
+    rows = {
+        r["rule"]: r
+        for r in run_instance(FakeInjectEnv(horizon=100, goal=0.8), DeterministicFake(), fake_instance(), cfg)
+    }
+    b, o = rows["b2ff"], rows["oracle"]
+    assert b["scores"] is not None and len(b["scores"]) == len(b["candidate_indices"]) == len(o["labels"])
+    pos = b["candidate_indices"].index(b["chosen_index"])
+    assert pos == max(range(len(b["scores"])), key=lambda i: b["scores"][i])
+    assert b["success"] == o["labels"][pos]  # holding its choice is that candidate's labelled branch
+    assert b["select_seconds"] is not None
+
+
+def test_a_mismatched_selector_is_a_clear_error_before_any_episode(tmp_path):
+    from fake_policies import DeterministicFake, FakeInjectEnv, fake_instance
+
+    from b2ff_policy.harness import EvalConfig, run_instance
+    from b2ff_policy.rules import make_rule
+
+    env, pol, inst = FakeInjectEnv(), DeterministicFake(), fake_instance()
+    with pytest.raises(ValueError, match="no selector at"):
+        run_instance(env, pol, inst, EvalConfig(rules=("b2ff",), selector=str(tmp_path / "none")))
+    other_suite = _trained(tmp_path / "a", suite="Goal")
+    with pytest.raises(ValueError, match="no input layer for suite 'Fake'"):
+        make_rule("b2ff", policy=pol, suite="Fake", selector=other_suite)
+    other_dim = _trained(tmp_path / "b", d=6)
+    with pytest.raises(ValueError, match="reads 6-d features on Fake; the policy encodes 4"):
+        make_rule("b2ff", policy=pol, suite="Fake", selector=other_dim)
+    other_policy = _trained(tmp_path / "c", sha="0123456789abcdef")
+    with pytest.raises(ValueError, match="trained on labels of policy version.s. 0123456789abcdef"):
+        run_instance(env, pol, inst, EvalConfig(rules=("no-fix", "b2ff"), selector=str(other_policy)))

@@ -1,0 +1,114 @@
+"""The ``b2ff`` rule: v* = argmax_c F_phi(c | o_f, H_f, C_f) (paper Eq. (4), Sec. 3.3) with a trained
+selector (``b2ff train-selector``).
+
+Bound at the start of a run to the policy and suite (``registry.Binds``), it loads the selector given
+by path or, by default, the shipped one (``b2ff_policy/checkpoints/selector/``) if it was trained on
+labels of this very policy (its fingerprint) for this suite. A selector without an input layer for
+the suite, with another feature dim, or trained on another policy version raises before any episode.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SHIPPED = Path(__file__).resolve().parent.parent / "checkpoints" / "selector"
+
+
+def _meta(path: Path) -> dict[str, Any]:
+    import json
+
+    return json.loads((path / "config.json").read_text())
+
+
+def selector_mismatch(path: str | Path, policy: Any, suite: str) -> str | None:
+    """Why the selector at ``path`` cannot serve ``policy`` on ``suite``, or None."""
+    from b2ff_policy.policies import fingerprint
+
+    path = Path(path)
+    if not (path / "config.json").exists():
+        return f"no selector at {path} (config.json + model.safetensors)"
+    meta = _meta(path)
+    dims = {s: int(d) for s, d in meta["model"]["input_dims"]}
+    if suite not in dims:
+        return f"the selector at {path} has no input layer for suite {suite!r} (it has {', '.join(dims)})"
+    if dims[suite] != int(policy.feature_dim):
+        d = policy.feature_dim
+        return f"the selector at {path} reads {dims[suite]}-d features on {suite}; the policy encodes {d}"
+    sha = fingerprint(policy)["sha"]
+    trained = meta["lineage"]["policy_sha"].get(suite, [])
+    if sha not in trained:
+        return (
+            f"the selector at {path} was trained on labels of policy version(s) {', '.join(trained) or '?'} on "
+            f"{suite}, not this one ({sha}): collect labels and train one for it (b2ff collect-labels, "
+            "b2ff train-selector), or pass --selector"
+        )
+    return None
+
+
+def find_selector(policy: Any, suite: str, path: str | Path | None = None) -> Path:
+    """The selector for (policy, suite): ``path`` if given, else the shipped one; a clear error otherwise."""
+    where = Path(path) if path is not None else SHIPPED
+    why = selector_mismatch(where, policy, suite)
+    if why:
+        raise ValueError(f"rule 'b2ff': {why}")
+    return where
+
+
+class B2FFSelector:
+    """The learned recoverability-aware selector as a selection rule (holds v* for the W chunks)."""
+
+    name = "b2ff"
+    uses_bank = True
+    holds_selection = True
+    needs_snapshot = False
+
+    def __init__(self, selector: str | Path | None = None) -> None:
+        self.path = selector
+        self.model: Any = None
+        self.suite: str | None = None
+        self.offsets: tuple[int, ...] = ()
+
+    def bind(self, *, policy: Any, suite: str | None) -> None:
+        from b2ff_policy.selector.train import load_selector
+
+        if suite is None:
+            raise ValueError("rule 'b2ff' needs the suite its selector serves")
+        path = find_selector(policy, suite, self.path)
+        self.model, meta = load_selector(path)
+        self.suite, self.offsets = suite, tuple(meta["model"]["offsets"])
+
+    def select(self, ctx: Any) -> Any:
+        import torch
+
+        from b2ff_policy.rules import Selection
+        from b2ff_policy.selector.data import Group, collate
+
+        if self.model is None:
+            raise RuntimeError("rule 'b2ff' is not bound: create it with make_rule('b2ff', policy=..., suite=...)")
+        if not ctx.candidates:
+            raise ValueError(f"empty candidate set at f={ctx.f}")
+        enc = ctx.policy.encode
+        g = Group(
+            suite=self.suite or "",
+            instance="",
+            type="",
+            bin=0,
+            obs=np.asarray(enc(ctx.obs), np.float32),
+            history=np.stack([np.asarray(enc(o), np.float32) for o in ctx.history]),
+            candidates=ctx.encodings().astype(np.float32),
+            labels=np.zeros(len(ctx.candidates), bool),
+            offsets=np.asarray([c.offset for c in ctx.candidates], np.int64),
+            no_fix_success=None,
+            policy_sha="",
+        )
+        b = collate([g], self.offsets)
+        with torch.no_grad():
+            scores = self.model(self.suite, b)["scores"][0, : len(ctx.candidates)]
+        i = int(scores.argmax())
+        return Selection(ctx.candidates[i].milestone, i, [float(x) for x in scores])
+
+    def chunk_milestone(self, sel: Any, k: int, obs: Any, ctx: Any) -> Any:
+        return sel.milestone  # held fixed for all W chunks (Algorithm 1)
