@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from b2ff_policy.selector.model import SelectorConfig
+from b2ff_policy.selector.proxy import ProxyConfig
 
 PRESETS = ("default", "debug")
 
@@ -61,7 +62,12 @@ class SelectorTrainConfig:
     """Train the learned selector (paper App. D) on ``b2ff collect-labels`` groups of the train split."""
 
     labels: tuple[Path, ...] = (Path("runs/labels/train"),)  # collect-labels output dirs (or .hdf5 files)
+    policy: str = "reference"  # the policy whose encode features the labels hold (encodes the demos)
+    # stage 1's successful trajectories: scripted demos, <dir>/<suite>.hdf5 (b2ff collect-demos)
+    demos: tuple[Path, ...] = (Path("runs/demos_sampled"),)
+    proxy_init: bool = True  # stage 1 before 3a (off: the projectors start from random weights)
     model: SelectorConfig = SelectorConfig(input_dims=())  # input_dims: filled from the groups' features
+    proxy: ProxyConfig = ProxyConfig()
     warm: WarmStartConfig = WarmStartConfig()
     fine: FineTuneConfig = FineTuneConfig()
     fine_tune: bool = True  # run stage 3b after 3a
@@ -78,6 +84,7 @@ class SelectorTrainConfig:
         if self.preset == "debug":
             return dataclasses.replace(
                 self,
+                proxy=dataclasses.replace(self.proxy, epochs=2, anchors_per_epoch=64, batch=32),
                 warm=dataclasses.replace(self.warm, epochs=2),
                 fine=dataclasses.replace(self.fine, epochs=2, steps_per_epoch=2),
             )
@@ -126,8 +133,10 @@ def _step(model: Any, opt: Any, loss: Any, clip: float) -> None:
     opt.step()
 
 
-def train_seed(cfg: SelectorTrainConfig, train: list, val: list, seed: int) -> tuple[Any, dict[str, Any]]:
-    """Stages 3a (and 3b) for one seed; returns the final model and per-epoch metrics."""
+def train_seed(
+    cfg: SelectorTrainConfig, train: list, val: list, seed: int, trajs: list | None = None
+) -> tuple[Any, dict[str, Any]]:
+    """Stages 1 (with ``trajs``), 3a and 3b for one seed; returns the final model and per-epoch metrics."""
     import torch
     from tqdm import tqdm
 
@@ -138,9 +147,13 @@ def train_seed(cfg: SelectorTrainConfig, train: list, val: list, seed: int) -> t
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model = Selector(cfg.model)
+    hist: dict[str, Any] = {"warm": [], "fine": []}
+    if trajs:
+        from b2ff_policy.selector.proxy import train_proxy
+
+        hist["proxy"] = train_proxy(model, trajs, cfg.proxy, seed)
     w = cfg.warm
     opt = torch.optim.AdamW(model.parameters(), lr=w.lr, weight_decay=w.weight_decay)
-    hist: dict[str, Any] = {"warm": [], "fine": []}
     for _ in tqdm(range(w.epochs), desc=f"seed {seed} warm start", unit="epoch", leave=False):
         model.train()
         losses = []
@@ -212,9 +225,17 @@ def train_selector(cfg: SelectorTrainConfig) -> Path:
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, input_dims=tuple(sorted(dims.items()))))
     train, val = split_by_instance(groups, cfg.val_fraction, seed=0)  # one split for every seed: comparable
     t0 = time.perf_counter()
+    trajs = None
+    if cfg.proxy_init:
+        from b2ff_policy.selector.proxy import load_trajectories
+
+        trajs = load_trajectories(cfg.policy, cfg.demos, sorted(dims), cfg.proxy.demos_per_task)
+        bad = {t.suite for t in trajs if t.feats.shape[1] != dims[t.suite]}
+        if bad:
+            raise ValueError(f"the demos' {cfg.policy} features do not match the labels' dims on {sorted(bad)}")
     runs = []
     for seed in cfg.seeds:
-        model, hist = train_seed(cfg, train, val, seed)
+        model, hist = train_seed(cfg, train, val, seed, trajs)
         stage = "fine" if cfg.fine_tune else "warm"
         runs.append({"seed": seed, "model": model, "hist": hist, "score": _last(hist[stage], cfg.select_last)})
         print(f"seed {seed}: validation top-1 (mean of the last {cfg.select_last} epochs) {runs[-1]['score']:.3f}")
@@ -226,6 +247,8 @@ def train_selector(cfg: SelectorTrainConfig) -> Path:
         "seed": best["seed"],
         "lineage": {
             "label_files": [str(f) for f in files],
+            "demos": [str(d) for d in cfg.demos] if cfg.proxy_init else [],
+            "trajectories": len(trajs or []),
             "policy_sha": {s: sorted({g.policy_sha for g in groups if g.suite == s}) for s in dims},
             "groups": {"train": len(train), "val": len(val)},
             "val_instances": sorted({f"{g.suite}/{g.instance}" for g in val}),

@@ -178,7 +178,7 @@ def test_seeded_training_is_bitwise_reproducible_and_the_checkpoint_round_trips(
     _fake_labels(tmp_path / "labels" / "oracle_Object_train.hdf5")
     small = SelectorConfig(input_dims=(), width=32, step_hidden=32, heads=4, latents=4)
     cfg = SelectorTrainConfig(
-        labels=(tmp_path / "labels",), model=small, preset="debug", seeds=(0, 1), out=tmp_path / "a"
+        labels=(tmp_path / "labels",), model=small, preset="debug", seeds=(0, 1), out=tmp_path / "a", proxy_init=False
     )
     a = train_selector(cfg)
     b = train_selector(dataclasses.replace(cfg, out=tmp_path / "b"))
@@ -209,7 +209,7 @@ def _trained(tmp_path, suite="Fake", d=4, sha=None):
     sha = sha or fingerprint(DeterministicFake())["sha"]
     _fake_labels(tmp_path / "labels" / f"oracle_{suite}_train.hdf5", d=d, suite=suite, sha=sha)
     cfg = SelectorTrainConfig(
-        labels=(tmp_path / "labels",), model=SMALL, preset="debug", seeds=(0,), out=tmp_path / "sel"
+        labels=(tmp_path / "labels",), model=SMALL, preset="debug", seeds=(0,), out=tmp_path / "sel", proxy_init=False
     )
     return train_selector(cfg)
 
@@ -251,3 +251,55 @@ def test_a_mismatched_selector_is_a_clear_error_before_any_episode(tmp_path):
     other_policy = _trained(tmp_path / "c", sha="0123456789abcdef")
     with pytest.raises(ValueError, match="trained on labels of policy version.s. 0123456789abcdef"):
         run_instance(env, pol, inst, EvalConfig(rules=("no-fix", "b2ff"), selector=str(other_policy)))
+
+
+def _trajs(n=12, d=D, seed=0):
+    import numpy as np
+
+    from b2ff_policy.selector.proxy import Trajectory
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        T = 40 if i % 4 == 0 else 180  # every fourth too short for a negative (> 10 chunks = 100 steps)
+        drift = np.linspace(0, 3, T)[:, None] * rng.normal(size=d)  # progress along a direction
+        out.append(
+            Trajectory(
+                "Object", f"Object/demos/demo_{i:02d}", (drift + 0.05 * rng.normal(size=(T, d))).astype(np.float32)
+            )
+        )
+    return out
+
+
+def test_stage1_pairs_obey_the_buckets_and_never_cross_trajectories_or_splits():
+    import numpy as np
+
+    from b2ff_policy.selector.proxy import ProxyConfig, chunk_gap, gap_bucket, sample, split_trajectories
+
+    assert gap_bucket(np.array([1, 2, 3, 4, 5, 8, 9, 16, 17, 40])).tolist() == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4]
+    trajs, cfg = _trajs(), ProxyConfig()
+    smp = sample(trajs, 2000, cfg, np.random.default_rng(1))
+    lens = np.array([len(t.feats) for t in trajs])[smp["traj"]]
+    gap = chunk_gap(smp["a"], smp["b"], 10)
+    assert (gap >= 1).all() and (gap_bucket(gap) == smp["bucket"]).all()  # no gap-0 pair; buckets exact
+    assert ((smp["b"] < lens) & (smp["p"] < lens) & (smp["n"] < lens)).all()  # indices of the same trajectory
+    assert (np.abs(smp["p"] - smp["a"]) <= 10).all() and (smp["p"] != smp["a"]).all()
+    neg = smp["has_neg"]
+    assert (np.abs(smp["n"][neg] - smp["a"][neg]) > 100).all() and not neg[lens == 40].any()
+    assert set(np.unique(smp["bucket"])) == {0, 1, 2, 3, 4}  # stratified: long gaps are drawn too
+    tr, va, te = split_trajectories(trajs)
+    keys = [{t.key for t in x} for x in (tr, va, te)]
+    assert sum(map(len, keys)) == len(trajs) and not (keys[0] & keys[1] or keys[0] & keys[2] or keys[1] & keys[2])
+
+
+def test_stage1_trains_the_projectors_and_reports_its_accuracies():
+    from b2ff_policy.selector.model import Selector
+    from b2ff_policy.selector.proxy import ProxyConfig, train_proxy
+
+    torch.manual_seed(0)
+    m = Selector(dataclasses.replace(SMALL, input_dims=(("Object", D),)))
+    before = m.step_in["Object"][1].weight.clone()
+    res = train_proxy(m, _trajs(n=30), ProxyConfig(epochs=3, anchors_per_epoch=256, batch=64), seed=0)
+    assert not torch.equal(before, m.step_in["Object"][1].weight)
+    assert len(res["epochs"]) == 3 and set(res["test"]) == {"gap_acc", "rank_acc"} and sum(res["trajectories"]) == 30
+    assert res["test"]["rank_acc"] > 0.5  # progress along a direction: near is nearer than far
