@@ -1,0 +1,115 @@
+"""The ``b2ff`` rule on a finished ``test`` board, scored offline (paper Table 1 layout, App. H.2 rank
+diagnostic): every rule's rows of the board plus ``b2ff``'s from the oracle's labels.
+
+    python benchmarks/selector_board.py --run runs/leaderboard_full            # the shipped selector
+    python benchmarks/selector_board.py --run runs/leaderboard_full --selector runs/selector --publish
+
+With a deterministic policy the ``b2ff`` rule reproduces the labelled branch of the candidate it ranks
+first (``b2ff_policy.selector.evaluate``), so no episode runs here. Writes ``<out>/leaderboard.md`` (the
+board's tables with ``b2ff``), ``<out>/selector_board.json``; the summary: Wilson intervals, McNemar
+against ``no-fix``, against the best other deployable rule and ``jittered-nominal``, per failure type,
+the average, the captured fraction of the oracle's headroom (b2ff - no-fix) / (oracle - no-fix), and
+the success of the rank-1..5 candidate per suite.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import tyro
+from _publish import publish  # benchmarks/_publish.py
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    run: Path = Path("runs/leaderboard_full")  # a test board with every rule and the oracle (episodes.jsonl)
+    selector: Path | None = None  # default: the shipped one (b2ff_policy/checkpoints/selector)
+    out: Path = Path("runs/bench/selector_board")
+    publish: bool = False  # append the tables to benchmarks/results/selector_test_board.md
+
+
+def _mcnemar(done, label_of, suites, insts, a, b, seed=0):
+    from b2ff_policy.leaderboard import mcnemar_exact
+
+    pairs = []
+    for s in suites:
+        for i in insts[s]:
+            x, y = done.get((label_of[s], i, a, seed)), done.get((label_of[s], i, b, seed))
+            if x and y:
+                pairs.append((x["success"], y["success"]))
+    k, m = sum(p and not q for p, q in pairs), sum(q and not p for p, q in pairs)
+    return {"rule_only": k, "other_only": m, "p": mcnemar_exact(k, m), "pairs": len(pairs)}
+
+
+def main(args: Args) -> None:
+    from b2ff_gym.jobs import load_done
+    from b2ff_policy.harness import EvalConfig
+    from b2ff_policy.leaderboard import LeaderboardConfig, report
+    from b2ff_policy.rules import is_deployable
+    from b2ff_policy.selector.evaluate import offline_rows, summarize
+    from b2ff_policy.selector.rule import SHIPPED
+
+    sel = args.selector or SHIPPED
+    key = lambda r: (r["policy"], r["instance"], r["rule"], r["seed"])  # noqa: E731
+    done = load_done(args.run / "episodes.jsonl", key)
+    rows = offline_rows(sel, args.run)
+    for r in rows:
+        base = done[(r["policy"], r["instance"], "no-fix", r["seed"])]
+        done[(r["policy"], r["instance"], "b2ff", r["seed"])] = {**base, "rule": "b2ff", "success": r["success"]}
+    rules = list(dict.fromkeys(k[2] for k in done))
+    rules = [r for r in rules if r not in ("b2ff", "oracle")] + ["b2ff", "oracle"]
+    suites = sorted({k[1].split("-")[0].capitalize() for k in done}, key=["Object", "Spatial", "Goal", "Long"].index)
+    label_of = {s: next(k[0] for k in done if k[1].startswith(s.lower())) for s in suites}
+    ids = {s: sorted({k[1] for k in done if k[1].startswith(s.lower())}) for s in suites}
+    insts = {
+        s: [{"id": i, "failure": {"type": done[(label_of[s], i, "no-fix", 0)]["type"]}} for i in ids[s]] for s in suites
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    cfg = LeaderboardConfig(out=args.out, split="test", eval=EvalConfig(rules=tuple(rules)))
+    sm = report(cfg, suites, label_of, insts, tuple(rules), done)
+    rated = {s: [i["id"] for i in insts[s] if i["id"] not in set(sm["uninjected"][s])] for s in suites}
+    avg = {r: sm["cells"][r]["avg"]["rate"] for r in rules}
+    others = [r for r in rules if is_deployable(r) and r not in ("b2ff", "no-fix")]
+    best = max(others, key=lambda r: avg[r])
+    tests = {
+        o: _mcnemar(done, label_of, suites, rated, "b2ff", o)
+        for o in dict.fromkeys(["no-fix", best, "jittered-nominal"])
+    }
+    head = (
+        (avg["b2ff"] - avg["no-fix"]) / (avg["oracle"] - avg["no-fix"])
+        if avg["oracle"] > avg["no-fix"]
+        else float("nan")
+    )
+    diag = summarize([r for r in rows if r["instance"] in {i for s in suites for i in rated[s]}])
+    res = {
+        "run": str(args.run),
+        "selector": str(sel),
+        "avg": avg,
+        "best_other_deployable": best,
+        "mcnemar_b2ff_vs": tests,
+        "oracle_headroom_captured": head,
+        "rank_success": {s: diag[s]["rank_success"] for s in suites},
+        "contexts": {s: diag[s]["contexts"] for s in suites},
+    }
+    (args.out / "selector_board.json").write_text(json.dumps(res, indent=1) + "\n")
+    md = (args.out / "leaderboard.md").read_text().split("\n")
+    lines = [f"Offline `b2ff` (selector `{sel}`) on `{args.run}`.", "", *md[md.index("") + 1 :]]
+    lines += ["", "| b2ff vs | b2ff only | other only | pairs | McNemar p |", "|---|---|---|---|---|"]
+    lines += [f"| {o} | {t['rule_only']} | {t['other_only']} | {t['pairs']} | {t['p']:.4f} |" for o, t in tests.items()]
+    lines += ["", f"Oracle headroom captured, (b2ff − no-fix) / (oracle − no-fix) on the average: **{head:.2f}**", ""]
+    lines += ["| suite | contexts | rank 1 | rank 2 | rank 3 | rank 4 | rank 5 |", "|---|---|---|---|---|---|---|"]
+    for s in suites:
+        cells = " | ".join("-" if np.isnan(x) else f"{100 * x:.1f}" for x in diag[s]["rank_success"])
+        lines.append(f"| {s} | {diag[s]['contexts']} | {cells} |")
+    text = "\n".join(lines)
+    print(text)
+    if args.publish:
+        print(f"appended to {publish('selector_test_board', text, sys.argv)}")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
