@@ -268,7 +268,8 @@ def _baselines(val: list) -> dict[str, float]:
     for name, delta in (("fixed-previous", -1), ("fixed-current", 0), ("fixed-near", 1)):
         hits = []
         for g in val:
-            i = int(np.argmin(np.abs(g.offsets - delta)))
+            d = np.abs(g.offsets - delta)
+            i = len(d) - 1 - int(np.argmin(d[::-1]))  # the nearest offset, ties to the later one (rules._by_offset)
             hits.append(bool(g.labels[i]))
         out[name] = float(np.mean(hits))
     nf = [g.no_fix_success for g in val if g.no_fix_success is not None]
