@@ -36,7 +36,8 @@ class Args:
 
 def _untrained(policy, suite: str, where: Path) -> Path:
     from b2ff_policy.policies import fingerprint
-    from b2ff_policy.selector.model import Selector, SelectorConfig, config_dict
+    from b2ff_policy.selector.config import SelectorConfig, config_dict
+    from b2ff_policy.selector.model import Selector
     from b2ff_policy.selector.train import save_selector
 
     cfg = SelectorConfig(input_dims=((suite, int(policy.feature_dim)),))

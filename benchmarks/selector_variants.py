@@ -33,7 +33,7 @@ class Args:
 
 
 def _train(args: Args, name: str, files: list[Path], offsets: bool) -> dict:
-    from b2ff_policy.selector.model import SelectorConfig
+    from b2ff_policy.selector.config import SelectorConfig
     from b2ff_policy.selector.train import SelectorTrainConfig, train_selector
 
     cfg = SelectorTrainConfig(

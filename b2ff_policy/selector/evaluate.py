@@ -30,11 +30,17 @@ def selector_scores(model: Any, suite: str, group: Any, offsets: tuple[int, ...]
 def offline_rows(selector: str | Path, run: str | Path, split: str = "test") -> list[dict[str, Any]]:
     """One row per (instance) of the label run in ``run`` (a collect-labels or leaderboard out dir with
     ``no-fix`` and ``oracle`` rows): the ``b2ff`` rule's success, chosen candidate position and rank info."""
+    from b2ff_policy.leaderboard import single_torch_thread
+
+    with single_torch_thread():  # as the leaderboard's workers score online: the same floats
+        return _offline_rows(selector, Path(run), split)
+
+
+def _offline_rows(selector: str | Path, run: Path, split: str) -> list[dict[str, Any]]:
     from b2ff_gym.jobs import load_done
     from b2ff_policy.selector.data import load_groups
     from b2ff_policy.selector.train import load_selector
 
-    run = Path(run)
     model, meta = load_selector(selector)
     offsets = tuple(meta["model"]["offsets"])
     rows = load_done(run / "episodes.jsonl", lambda r: (r["policy"], r["instance"], r["rule"], r["seed"]))

@@ -17,35 +17,13 @@ is per suite (``input_dims``: feature dims differ between suites' policies), the
 
 from __future__ import annotations
 
-import dataclasses
-from typing import Any
-
 import torch
 from torch import nn
 
+from b2ff_policy.selector.config import SelectorConfig
+
 NEG = -1e9  # the logit of an invalid / padded candidate slot (App. C.3)
-
-
-@dataclasses.dataclass(frozen=True)
-class SelectorConfig:
-    """Selector architecture (paper App. C defaults)."""
-
-    input_dims: tuple[tuple[str, int], ...] = (("Object", 64),)  # (suite, D of its policy's encode)
-    step_hidden: int = 512  # g_step's hidden width
-    width: int = 256  # every hidden state
-    latents: int = 16  # context latent slots
-    heads: int = 8
-    dropout: float = 0.1
-    mlp_ratio: float = 4.0
-    context_blocks: int = 2  # latent self-attention blocks after the cross-attention
-    candidate_blocks: int = 2  # (self-attention, cross-attention to the latents) pairs
-    # a learned embedding of each candidate's offset delta, added to its pair token (the paper does not
-    # say whether candidates know their offset; off = the paper's architecture as written)
-    offset_embedding: bool = False
-    offsets: tuple[int, ...] = (-1, 0, 1, 2, 4)  # Delta, for the offset embedding's index
-
-    def dims(self) -> dict[str, int]:
-        return dict(self.input_dims)
+__all__ = ["NEG", "Selector", "SelectorConfig", "count_parameters"]
 
 
 class _Block(nn.Module):
@@ -168,9 +146,3 @@ def _self_masked(blk: _Block, q: torch.Tensor, valid: torch.Tensor) -> torch.Ten
 
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
-
-
-def config_dict(cfg: SelectorConfig) -> dict[str, Any]:
-    d = dataclasses.asdict(cfg)
-    d["input_dims"] = [list(x) for x in cfg.input_dims]
-    return d

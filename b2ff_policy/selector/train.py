@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from b2ff_policy.selector.model import SelectorConfig
+from b2ff_policy.selector.config import SelectorConfig
 from b2ff_policy.selector.proxy import ProxyConfig
 
 PRESETS = ("default", "debug")

@@ -1,0 +1,34 @@
+"""The selector's architecture config (paper App. C), importable without torch (the CLI builds from it)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+
+@dataclasses.dataclass(frozen=True)
+class SelectorConfig:
+    """Selector architecture (paper App. C defaults)."""
+
+    input_dims: tuple[tuple[str, int], ...] = (("Object", 64),)  # (suite, D of its policy's encode)
+    step_hidden: int = 512  # g_step's hidden width
+    width: int = 256  # every hidden state
+    latents: int = 16  # context latent slots
+    heads: int = 8
+    dropout: float = 0.1
+    mlp_ratio: float = 4.0
+    context_blocks: int = 2  # latent self-attention blocks after the cross-attention
+    candidate_blocks: int = 2  # (self-attention, cross-attention to the latents) pairs
+    # a learned embedding of each candidate's offset delta, added to its pair token (the paper does not
+    # say whether candidates know their offset; off = the paper's architecture as written)
+    offset_embedding: bool = False
+    offsets: tuple[int, ...] = (-1, 0, 1, 2, 4)  # Delta, for the offset embedding's index
+
+    def dims(self) -> dict[str, int]:
+        return dict(self.input_dims)
+
+
+def config_dict(cfg: SelectorConfig) -> dict[str, Any]:
+    d = dataclasses.asdict(cfg)
+    d["input_dims"] = [list(x) for x in cfg.input_dims]
+    return d
