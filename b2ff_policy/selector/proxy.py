@@ -203,7 +203,7 @@ def evaluate_proxy(model: Any, head: Any, trajs: Sequence[Trajectory], cfg: Prox
     if not trajs:
         return {}
     model.eval()
-    res: dict[str, list[float]] = {"gap_acc": [], "rank_acc": [], "weight": []}
+    gap_hits = rank_hits = anchors = triplets = 0.0
     with torch.no_grad():
         for s in sorted({t.suite for t in trajs}):
             ts = [t for t in trajs if t.suite == s]
@@ -213,8 +213,13 @@ def evaluate_proxy(model: Any, head: Any, trajs: Sequence[Trajectory], cfg: Prox
                 model, head, s, t["a"], t["b"], t["p"], t["n"], torch.from_numpy(smp["bucket"]),
                 torch.from_numpy(smp["has_neg"]), cfg,
             )  # fmt: skip
-            res["gap_acc"].append(float(out["gap_acc"]))
-            res["rank_acc"].append(float(out["rank_acc"]))
-            res["weight"].append(len(ts))
-    w = np.array(res["weight"], float)
-    return {k: float(np.average(res[k], weights=w)) for k in ("gap_acc", "rank_acc")}
+            k = int(smp["has_neg"].sum())  # anchors with a triplet (a trajectory long enough for a negative)
+            gap_hits += float(out["gap_acc"]) * n
+            rank_hits += float(out["rank_acc"]) * k
+            anchors, triplets = anchors + n, triplets + k
+    return {
+        "gap_acc": gap_hits / anchors,
+        "rank_acc": rank_hits / triplets if triplets else float("nan"),
+        "triplets": int(triplets),
+        "anchors": int(anchors),
+    }

@@ -162,7 +162,7 @@ def train_seed(
             out = model(b["suite"], b)
             loss = warm_start_loss(out["scores"], b["labels"], b["candidate_valid"], w.lam_bce, w.lam_group)
             _step(model, opt, loss, w.clip)
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
         hist["warm"].append({"loss": float(np.mean(losses)), "val_top1": top1(model, val)})
     if cfg.fine_tune:
         f = cfg.fine
@@ -196,7 +196,7 @@ def train_seed(
                 ls = fine_tune_loss(out, b["labels"], b["candidate_valid"], wf, f.alpha, f.lam_bc)
                 _step(model, opt, ls["loss"], f.clip)
                 for k, v in ls.items():
-                    parts[k].append(float(v))
+                    parts[k].append(float(v.detach()))
             hist["fine"].append({**{k: float(np.mean(v)) for k, v in parts.items()}, "val_top1": top1(model, val)})
     return model, hist
 

@@ -301,5 +301,5 @@ def test_stage1_trains_the_projectors_and_reports_its_accuracies():
     before = m.step_in["Object"][1].weight.clone()
     res = train_proxy(m, _trajs(n=30), ProxyConfig(epochs=3, anchors_per_epoch=256, batch=64), seed=0)
     assert not torch.equal(before, m.step_in["Object"][1].weight)
-    assert len(res["epochs"]) == 3 and set(res["test"]) == {"gap_acc", "rank_acc"} and sum(res["trajectories"]) == 30
+    assert len(res["epochs"]) == 3 and {"gap_acc", "rank_acc"} <= set(res["test"]) and sum(res["trajectories"]) == 30
     assert res["test"]["rank_acc"] > 0.5  # progress along a direction: near is nearer than far
