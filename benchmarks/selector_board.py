@@ -27,7 +27,7 @@ from _publish import publish  # benchmarks/_publish.py
 @dataclasses.dataclass(frozen=True)
 class Args:
     run: Path = Path("runs/leaderboard_full")  # a test board with every rule and the oracle (episodes.jsonl)
-    selector: Path | None = None  # default: the shipped one (b2ff_policy/checkpoints/selector)
+    selector: Path | None = None  # default: the shipped one (b2ff_policy/checkpoints/selectors/reference)
     out: Path = Path("runs/bench/selector_board")
     publish: bool = False  # append the tables to benchmarks/results/selector_test_board.md
 

@@ -28,7 +28,7 @@ from _publish import publish  # benchmarks/_publish.py
 class Args:
     suite: str = "Object"
     policy: str = "reference"  # policy spec (b2ff_policy.policies)
-    selector: Path | None = None  # default: the shipped one (b2ff_policy/checkpoints/selector)
+    selector: Path | None = None  # default: the shipped one (b2ff_policy/checkpoints/selectors/reference)
     repeats: int = 300
     out: Path = Path("runs/bench/selector_speed.json")
     publish: bool = False  # append a table to benchmarks/results/selector_speed.md

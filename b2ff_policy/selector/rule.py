@@ -2,7 +2,7 @@
 selector (``b2ff train-selector``).
 
 Bound at the start of a run to the policy and suite (``registry.Binds``), it loads the selector given
-by path or, by default, the shipped one (``b2ff_policy/checkpoints/selector/``) if it was trained on
+by path or, by default, the shipped one (``b2ff_policy/checkpoints/selectors/reference/``) if it was trained on
 labels of this very policy (its fingerprint) for this suite. A selector without an input layer for
 the suite, with another feature dim, or trained on another policy version raises before any episode.
 """
@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-SHIPPED = Path(__file__).resolve().parent.parent / "checkpoints" / "selector"
+# the shipped selector of the reference policy (one for the four suites)
+SHIPPED = Path(__file__).resolve().parent.parent / "checkpoints" / "selectors" / "reference"
 
 
 def _meta(path: Path) -> dict[str, Any]:
