@@ -303,3 +303,30 @@ def test_stage1_trains_the_projectors_and_reports_its_accuracies():
     assert not torch.equal(before, m.step_in["Object"][1].weight)
     assert len(res["epochs"]) == 3 and {"gap_acc", "rank_acc"} <= set(res["test"]) and sum(res["trajectories"]) == 30
     assert res["test"]["rank_acc"] > 0.5  # progress along a direction: near is nearer than far
+
+
+@pytest.mark.slow
+@pytest.mark.ci_slow
+def test_the_shipped_selector_on_a_real_board_and_offline_equals_online(tmp_path):
+    """A real leaderboard with b2ff (shipped selector, found by the policy's fingerprint); with branching
+    off b2ff runs its own episode from reset, and scoring it offline from the oracle's labels gives the
+    same success on every instance."""
+    import json
+
+    from b2ff_policy.harness import EvalConfig
+    from b2ff_policy.leaderboard import LeaderboardConfig, run_leaderboard
+    from b2ff_policy.selector.evaluate import offline_rows
+    from b2ff_policy.selector.rule import SHIPPED
+
+    ev = EvalConfig(rules=("no-fix", "b2ff", "oracle"), branching="off")
+    sm = run_leaderboard(LeaderboardConfig(suites=("Object",), n=3, eval=ev, workers=1, qualitative=0, out=tmp_path))
+    assert sm["missing_rows"] == 0 and "b2ff" in sm["rules"]
+    rows = [json.loads(x) for x in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    online = {r["instance"]: r for r in rows if r["rule"] == "b2ff"}
+    assert all(not r["branched"] for r in online.values())  # independent episodes
+    offline = {r["instance"]: r for r in offline_rows(SHIPPED, tmp_path)}
+    assert set(offline) == set(online) and len(online) == 3
+    for i, r in online.items():
+        assert offline[i]["success"] == r["success"], i
+        if offline[i]["context"]:
+            assert r["chosen_offset"] == offline[i]["chosen_offset"], i
