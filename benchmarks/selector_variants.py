@@ -3,7 +3,9 @@ one selector shared by the suites vs one per suite; a learned offset embedding o
 
     python benchmarks/selector_variants.py --labels runs/labels/train --demos runs/demos_sampled --publish
 
-Trains every variant with ``b2ff train-selector``'s code for each seed and reads its validation top-1
+Trains every variant with ``b2ff train-selector``'s code for each seed (a variant whose
+``<out>/<variant>/config.json`` exists is read back, so variants can run in parallel processes with
+``--variants`` and be tabled together afterwards) and reads its validation top-1
 (averaged over the last epochs of each stage) from the saved ``config.json``; per-suite selectors
 are trained on one suite's groups each and their validation groups pooled. Prints mean and spread
 over seeds, next to fixed rules and the oracle on the same validation groups.
@@ -28,6 +30,7 @@ class Args:
     seeds: tuple[int, ...] = (0, 1, 2)
     variants: tuple[str, ...] = ("shared", "shared+offsets", "per-suite")
     proxy_init: bool = True
+    threads: int = 1  # torch CPU threads per training process
     out: Path = Path("runs/bench/selector_variants")
     publish: bool = False  # append the table to benchmarks/results/selector_variants.md
 
@@ -36,12 +39,21 @@ def _train(args: Args, name: str, files: list[Path], offsets: bool) -> dict:
     from b2ff_policy.selector.config import SelectorConfig
     from b2ff_policy.selector.train import SelectorTrainConfig, train_selector
 
+    done = args.out / name / "config.json"
+    if done.exists():  # resumable: a variant already trained with these seeds is read back, not retrained
+        meta = json.loads(done.read_text())
+        same = meta["train"]["seeds"] == list(args.seeds) and meta["model"]["offset_embedding"] == offsets
+        if not same:
+            raise SystemExit(f"{done} was trained with other seeds or offset setting; remove it or pick another --out")
+        print(f"{name}: read back from {done}")
+        return meta
     cfg = SelectorTrainConfig(
         labels=tuple(files),
         demos=args.demos,
         proxy_init=args.proxy_init,
         model=SelectorConfig(input_dims=(), offset_embedding=offsets),
         seeds=args.seeds,
+        threads=args.threads,
         out=args.out / name,
     )
     return json.loads((train_selector(cfg) / "config.json").read_text())
