@@ -5,7 +5,9 @@ diagnostic): every rule's rows of the board plus ``b2ff``'s from the oracle's la
     python benchmarks/selector_board.py --run runs/leaderboard_full --selector runs/selector --publish
 
 With a deterministic policy the ``b2ff`` rule reproduces the labelled branch of the candidate it ranks
-first (``b2ff_policy.selector.evaluate``), so no episode runs here. Writes ``<out>/leaderboard.md`` (the
+first (``b2ff_policy.selector.evaluate``), so no episode runs here. A board that already holds online
+``b2ff`` rows (``b2ff leaderboard`` with the selector) keeps them, and the offline score is checked
+against them instance by instance. Writes ``<out>/leaderboard.md`` (the
 board's tables with ``b2ff``), ``<out>/selector_board.json``; the summary: Wilson intervals, McNemar
 against ``no-fix``, against the best other deployable rule and ``jittered-nominal``, per failure type,
 the average, the captured fraction of the oracle's headroom (b2ff - no-fix) / (oracle - no-fix), and
@@ -57,9 +59,18 @@ def main(args: Args) -> None:
     key = lambda r: (r["policy"], r["instance"], r["rule"], r["seed"])  # noqa: E731
     done = load_done(args.run / "episodes.jsonl", key)
     rows = offline_rows(sel, args.run)
+    online = {k: v for k, v in done.items() if k[2] == "b2ff"}
+    differ = []
     for r in rows:
+        k = (r["policy"], r["instance"], "b2ff", r["seed"])
+        if online:
+            if k not in online:
+                raise SystemExit(f"{args.run} has online b2ff rows but none for {r['instance']}: finish that board")
+            if bool(online[k]["success"]) != r["success"]:
+                differ.append(r["instance"])
+            continue
         base = done[(r["policy"], r["instance"], "no-fix", r["seed"])]
-        done[(r["policy"], r["instance"], "b2ff", r["seed"])] = {**base, "rule": "b2ff", "success": r["success"]}
+        done[k] = {**base, "rule": "b2ff", "success": r["success"]}
     rules = list(dict.fromkeys(k[2] for k in done))
     rules = [r for r in rules if r not in ("b2ff", "oracle")] + ["b2ff", "oracle"]
     suites = sorted({k[1].split("-")[0].capitalize() for k in done}, key=["Object", "Spatial", "Goal", "Long"].index)
@@ -84,6 +95,13 @@ def main(args: Args) -> None:
         if avg["oracle"] > avg["no-fix"]
         else float("nan")
     )
+    mix = {  # the test labels' groups (App. D.3), by kind
+        s: {
+            k: sum(1 for r in rows if r["suite"] == s and r["context"] and _kind(r["rank_success"]) == k)
+            for k in ("all-fail", "all-success", "mixed")
+        }
+        for s in suites
+    }
     diag = summarize([r for r in rows if r["instance"] in {i for s in suites for i in rated[s]}])
     res = {
         "run": str(args.run),
@@ -94,14 +112,25 @@ def main(args: Args) -> None:
         "oracle_headroom_captured": head,
         "rank_success": {s: diag[s]["rank_success"] for s in suites},
         "contexts": {s: diag[s]["contexts"] for s in suites},
+        "label_mix": mix,
+        "online_rows": len(online),
+        "offline_differs_from_online": differ,
     }
     (args.out / "selector_board.json").write_text(json.dumps(res, indent=1) + "\n")
     md = (args.out / "leaderboard.md").read_text().split("\n")
-    lines = [f"Offline `b2ff` (selector `{sel}`) on `{args.run}`.", "", *md[md.index("") + 1 :]]
+    how = (
+        f"Online `b2ff` rows ({len(online)}) of `{args.run}`; the offline score from its labels "
+        + (f"differs on {len(differ)}: {', '.join(differ)}." if differ else "agrees on every instance.")
+        if online
+        else f"Offline `b2ff` (selector `{sel}`) on `{args.run}`."
+    )
+    lines = [how, "", *md[md.index("") + 1 :]]
     lines += ["", "| b2ff vs | b2ff only | other only | pairs | McNemar p |", "|---|---|---|---|---|"]
     lines += [f"| {o} | {t['rule_only']} | {t['other_only']} | {t['pairs']} | {t['p']:.4f} |" for o, t in tests.items()]
     lines += ["", f"Oracle headroom captured, (b2ff − no-fix) / (oracle − no-fix) on the average: **{head:.2f}**", ""]
-    lines += ["| suite | contexts | rank 1 | rank 2 | rank 3 | rank 4 | rank 5 |", "|---|---|---|---|---|---|---|"]
+    lines += ["| suite | test contexts | all-fail | all-success | mixed |", "|---|---|---|---|---|"]
+    lines += [f"| {s} | {sum(mix[s].values())} | {' | '.join(str(v) for v in mix[s].values())} |" for s in suites]
+    lines += ["", "| suite | contexts | rank 1 | rank 2 | rank 3 | rank 4 | rank 5 |", "|---|---|---|---|---|---|---|"]
     for s in suites:
         cells = " | ".join("-" if np.isnan(x) else f"{100 * x:.1f}" for x in diag[s]["rank_success"])
         lines.append(f"| {s} | {diag[s]['contexts']} | {cells} |")
@@ -109,6 +138,10 @@ def main(args: Args) -> None:
     print(text)
     if args.publish:
         print(f"appended to {publish('selector_test_board', text, sys.argv)}")
+
+
+def _kind(labels: list[bool]) -> str:
+    return "all-fail" if not any(labels) else "all-success" if all(labels) else "mixed"
 
 
 if __name__ == "__main__":

@@ -78,28 +78,53 @@ def main(args: Args) -> None:
         cands = b.candidates(f, cfg.offsets)
         rule.select(RecoveryContext(policy, f, obs, hist, cands, np.random.default_rng(0)))
 
-    trigger()
-    ts = []
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        trigger()
-        ts.append((time.perf_counter() - t0) * 1e3)
+    def build() -> None:  # candidate construction alone
+        FamiliarFutureBank(policy, bank.origin, list(bank.milestones)).candidates(11, cfg.offsets)
+
+    cands = FamiliarFutureBank(policy, bank.origin, list(bank.milestones)).candidates(11, cfg.offsets)
+    ctx = RecoveryContext(policy, 11, obs, hist, cands, np.random.default_rng(0))
+
+    def encode() -> None:  # the policy's encode of o_f, H_f and C_f, as the rule calls it
+        policy.encode(obs)
+        [policy.encode(o) for o in hist]
+        ctx.encodings()
+
+    batch = rule.batch(ctx)
+
+    def forward() -> None:
+        with torch.no_grad():
+            rule.model(suite, batch)
+
+    def median_ms(fn) -> tuple[float, float]:
+        fn()
+        ts = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            fn()
+            ts.append((time.perf_counter() - t0) * 1e3)
+        return round(statistics.median(ts), 3), round(sorted(ts)[int(0.9 * len(ts))], 3)
+
+    total = median_ms(trigger)
+    parts = {k: median_ms(f)[0] for k, f in (("candidates", build), ("encode", encode), ("forward", forward))}
     res = {
         "suite": suite,
         "policy": args.policy,
         "selector": str(path) if trained else "untrained (same architecture; timing only)",
         "parameters": count_parameters(rule.model),
-        "median_ms": round(statistics.median(ts), 3),
-        "p90_ms": round(sorted(ts)[int(0.9 * len(ts))], 3),
+        "median_ms": total[0],
+        "p90_ms": total[1],
+        "median_ms_parts": parts,
         "torch_threads": torch.get_num_threads(),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=1) + "\n")
     table = "\n".join(
         [
-            "| suite | selector | parameters | median ms / trigger | p90 ms |",
-            "|---|---|---|---|---|",
-            f"| {suite} | {res['selector']} | {res['parameters']:,} | {res['median_ms']} | {res['p90_ms']} |",
+            "| suite | selector | parameters | median ms / trigger | p90 ms | candidates | encode | forward |",
+            "|---|---|---|---|---|---|---|---|",
+            f"| {suite} | {res['selector']} | {res['parameters']:,} | {res['median_ms']} | {res['p90_ms']} | "
+            + " | ".join(str(parts[k]) for k in ("candidates", "encode", "forward"))
+            + " |",
         ]
     )
     print(table)

@@ -40,12 +40,11 @@ def _train(args: Args, name: str, files: list[Path], offsets: bool) -> dict:
     from b2ff_policy.selector.train import SelectorTrainConfig, train_selector
 
     done = args.out / name / "config.json"
-    if done.exists():  # resumable: a variant already trained with these seeds is read back, not retrained
+    if done.exists():  # resumable: a variant already trained is read back (with its own seeds), not retrained
         meta = json.loads(done.read_text())
-        same = meta["train"]["seeds"] == list(args.seeds) and meta["model"]["offset_embedding"] == offsets
-        if not same:
-            raise SystemExit(f"{done} was trained with other seeds or offset setting; remove it or pick another --out")
-        print(f"{name}: read back from {done}")
+        if meta["model"]["offset_embedding"] != offsets:
+            raise SystemExit(f"{done} was trained with another offset setting; remove it or pick another --out")
+        print(f"{name}: read back from {done} (seeds {meta['train']['seeds']})")
         return meta
     cfg = SelectorTrainConfig(
         labels=tuple(files),
@@ -70,7 +69,7 @@ def main(args: Args) -> None:
             n_val = sum(m["lineage"]["groups"]["val"] for m in metas)
             per_seed = [  # pooled over suites, weighted by their validation groups
                 sum(m["seeds"][k]["val_top1_selected"] * m["lineage"]["groups"]["val"] for m in metas) / n_val
-                for k in range(len(args.seeds))
+                for k in range(min(len(m["seeds"]) for m in metas))
             ]
             base = {}
         else:
@@ -82,17 +81,19 @@ def main(args: Args) -> None:
             )
         res[v] = {
             "val_groups": n_val,
+            "seeds": len(per_seed),
             "per_seed": per_seed,
             "mean": float(np.mean(per_seed)),
             "sd": float(np.std(per_seed)),
         }
         if base:
             res["_baselines"] = base
-    lines = ["| variant | validation groups | top-1 per seed | mean | sd |", "|---|---|---|---|---|"]
+    lines = ["| variant | validation groups | seeds | top-1 per seed | mean | sd |", "|---|---|---|---|---|---|"]
     for v in args.variants:
         r = res[v]
         seeds = ", ".join(f"{100 * x:.1f}" for x in r["per_seed"])
-        lines.append(f"| {v} | {r['val_groups']} | {seeds} | {100 * r['mean']:.1f} | {100 * r['sd']:.1f} |")
+        stat = f"{100 * r['mean']:.1f} | {100 * r['sd']:.1f}"
+        lines.append(f"| {v} | {r['val_groups']} | {r['seeds']} | {seeds} | {stat} |")
     if "_baselines" in res:
         lines += [
             "",

@@ -81,10 +81,8 @@ class B2FFSelector:
         self.model, meta = load_selector(path)
         self.suite, self.offsets = suite, tuple(meta["model"]["offsets"])
 
-    def select(self, ctx: Any) -> Any:
-        import torch
-
-        from b2ff_policy.rules import Selection
+    def batch(self, ctx: Any) -> dict[str, Any]:
+        """The recovery context as the selector's batch of one: encode(o_f), encode(H_f), encode(C_f)."""
         from b2ff_policy.selector.data import Group, collate
 
         if self.model is None:
@@ -105,7 +103,14 @@ class B2FFSelector:
             no_fix_success=None,
             policy_sha="",
         )
-        b = collate([g], self.offsets)
+        return collate([g], self.offsets)
+
+    def select(self, ctx: Any) -> Any:
+        import torch
+
+        from b2ff_policy.rules import Selection
+
+        b = self.batch(ctx)
         with torch.no_grad():
             scores = self.model(self.suite, b)["scores"][0, : len(ctx.candidates)]
         i = int(scores.argmax())
