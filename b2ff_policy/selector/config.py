@@ -20,8 +20,9 @@ class SelectorConfig:
     context_blocks: int = 2  # latent self-attention blocks after the cross-attention
     candidate_blocks: int = 2  # (self-attention, cross-attention to the latents) pairs
     # a learned embedding of each candidate's offset delta, added to its pair token (the paper does not
-    # say whether candidates know their offset; off = the paper's architecture as written)
-    offset_embedding: bool = False
+    # say whether candidates know their offset; off = the paper's architecture as written). On: it won
+    # on the train split's validation groups (benchmarks/results/selector_variants.md), and it is shipped
+    offset_embedding: bool = True
     offsets: tuple[int, ...] = (-1, 0, 1, 2, 4)  # Delta, for the offset embedding's index
 
     def dims(self) -> dict[str, int]:

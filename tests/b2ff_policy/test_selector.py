@@ -31,7 +31,9 @@ def _batch(b=3, h=4, c=5, seed=0):
     hv[0, :2] = False  # an early recovery context: two history frames only
     cv = torch.ones(b, c, dtype=torch.bool)
     cv[1, 3:] = False  # a short C_f near the start of the bank
+    off = torch.arange(c).expand(b, c).masked_fill(~cv, -1)  # offset positions in Delta, -1: padded
     return {
+        "offset_index": off,
         "obs": torch.randn(b, D, generator=g),
         "history": torch.randn(b, h, D, generator=g),
         "history_valid": hv,
@@ -71,9 +73,9 @@ def test_the_paper_size_is_about_six_million_parameters():
 def test_an_offset_embedding_needs_the_offsets():
     m, batch = _model(offset_embedding=True), _batch()
     with pytest.raises(ValueError, match="offset_index"):
-        m("Object", batch)
-    out = m("Object", {**batch, "offset_index": torch.arange(5).expand(3, 5)})
-    assert torch.allclose(out["scores"], _model()("Object", batch)["scores"])  # zero-initialised
+        m("Object", {k: v for k, v in batch.items() if k != "offset_index"})
+    out = m("Object", batch)
+    assert torch.allclose(out["scores"], _model(offset_embedding=False)("Object", batch)["scores"])  # zero-init
 
 
 S = torch.tensor([[1.0, 2.0, 0.5, 9.0], [0.3, -0.2, 0.0, 0.0]])
