@@ -34,7 +34,7 @@ import json
 import math
 import time
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -143,7 +143,8 @@ def mcnemar_exact(b: int, c: int) -> float:
 
 
 # ---------------------------------------------------------------------- workers
-def _key(r: dict[str, Any]) -> tuple:
+def row_key(r: dict[str, Any]) -> tuple:
+    """A board row's identity in ``episodes.jsonl``: (policy label, instance, rule, seed)."""
     return (r["policy"], r["instance"], r["rule"], r["seed"])
 
 
@@ -229,17 +230,24 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     if not suites:
         raise FileNotFoundError("no shipped reference checkpoint: pass --suites and --policy")
     labels = {s: spec.label(s) for s in suites}  # the policy's name in the rows
-    rules, notes = _with_selector(cfg, spec, suites, rules)
+    made: dict[str, Any] = {}  # each suite's policy, made once for the checks before any episode
+
+    def policy_of(s: str) -> Any:
+        from b2ff_policy.policies import make_policy
+
+        return made[s] if s in made else made.setdefault(s, make_policy(spec, s))
+
+    rules, notes = _with_selector(cfg, policy_of, suites, rules)
     n = per_suite_n(cfg.n, len(suites))
     insts = {s: balanced(load_instances(s, cfg.split), n) for s in suites}
     ecfg = dataclasses.replace(cfg.eval, rules=rules)
     offline = [r for r in rules if not is_deployable(r)]  # the oracle: its labels are stored as HDF5
     cfg.out.mkdir(parents=True, exist_ok=True)
     path = cfg.out / "episodes.jsonl"
-    done = load_done(path, _key)
+    done = load_done(path, row_key)
     # rows are keyed by the policy's label; the fingerprint in them says which version ran them
     for s in suites:
-        _check_fingerprint(done, spec, s, labels[s], {i["id"] for i in insts[s]}, path)
+        _check_fingerprint(done, policy_of, s, labels[s], {i["id"] for i in insts[s]}, path)
 
     jobs = []
     for s in suites:
@@ -270,7 +278,7 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
             if ctx is not None:
                 inst = meta_by_id[r["instance"]]
                 key = (r["policy"], r["instance"], "no-fix", r["seed"])  # the same context without a fix
-                nofix = next((x for x in rows if _key(x) == key), None) or done.get(key)
+                nofix = next((x for x in rows if row_key(x) == key), None) or done.get(key)
                 attrs = {
                     "no_fix_success": "" if nofix is None else bool(nofix["success"]),
                     "instance": r["instance"],
@@ -294,7 +302,7 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
         total,
         workers=cfg.workers,
         desc="leaderboard instances",
-        key=_key,
+        key=row_key,
         done=done,
         backend=cfg.backend,
         on_rows=store,
@@ -314,12 +322,11 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
 
 
 def _with_selector(
-    cfg: LeaderboardConfig, spec: PolicySpec, suites: list[str], rules: tuple[str, ...]
+    cfg: LeaderboardConfig, policy_of: Callable[[str], Any], suites: list[str], rules: tuple[str, ...]
 ) -> tuple[tuple[str, ...], list[str]]:
     """The ``b2ff`` rule needs a selector trained for this policy on every suite: checked here, before any
     episode. Asked for by name, a missing one is an error; in the default rule set it is left out with a
     note (a third-party policy still gets its board)."""
-    from b2ff_policy.policies import make_policy
     from b2ff_policy.selector.rule import find_selector
 
     if "b2ff" not in rules:
@@ -327,7 +334,7 @@ def _with_selector(
     why = []
     for s in suites:
         try:
-            find_selector(make_policy(spec, s), s, cfg.eval.selector)
+            find_selector(policy_of(s), s, cfg.eval.selector)
         except ValueError as err:
             why.append(str(err))
     if not why:
@@ -349,10 +356,12 @@ def default_suites(spec: PolicySpec) -> list[str]:
     return list(SUITES)
 
 
-def _check_fingerprint(done: dict, spec: PolicySpec, suite: str, label: str, ids: set[str], path: Path) -> None:
+def _check_fingerprint(
+    done: dict, policy_of: Callable[[str], Any], suite: str, label: str, ids: set[str], path: Path
+) -> None:
     """Refuse to resume into rows of another version of the policy (its code or weights changed since),
     or rows without a fingerprint. Only when rows exist is the policy made here, to fingerprint it."""
-    from b2ff_policy.policies import fingerprint, make_policy
+    from b2ff_policy.policies import fingerprint
 
     rows = [r for k, r in done.items() if k[0] == label and k[1] in ids]
     if not rows:
@@ -360,7 +369,7 @@ def _check_fingerprint(done: dict, spec: PolicySpec, suite: str, label: str, ids
     if any(not r.get("policy_sha") for r in rows):
         raise ValueError(f"{path} holds rows of policy {label!r} on {suite} without a fingerprint: use another --out")
     shas = _shas(done, label, ids)
-    now = fingerprint(make_policy(spec, suite))["sha"]
+    now = fingerprint(policy_of(suite))["sha"]
     if shas != {now}:
         raise ValueError(
             f"{path} holds rows of another version of policy {label!r} on {suite} (fingerprint "

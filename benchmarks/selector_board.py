@@ -50,14 +50,13 @@ def _mcnemar(done, label_of, suites, insts, a, b, seed=0):
 def main(args: Args) -> None:
     from b2ff_gym.jobs import load_done
     from b2ff_policy.harness import EvalConfig
-    from b2ff_policy.leaderboard import LeaderboardConfig, report
+    from b2ff_policy.leaderboard import LeaderboardConfig, report, row_key
     from b2ff_policy.rules import is_deployable
     from b2ff_policy.selector.evaluate import offline_rows, summarize
     from b2ff_policy.selector.rule import SHIPPED
 
     sel = args.selector or SHIPPED
-    key = lambda r: (r["policy"], r["instance"], r["rule"], r["seed"])  # noqa: E731
-    done = load_done(args.run / "episodes.jsonl", key)
+    done = load_done(args.run / "episodes.jsonl", row_key)
     rows = offline_rows(sel, args.run)
     online = {k: v for k, v in done.items() if k[2] == "b2ff"}
     differ = []

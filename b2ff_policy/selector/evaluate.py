@@ -38,12 +38,13 @@ def offline_rows(selector: str | Path, run: str | Path, split: str = "test") -> 
 
 def _offline_rows(selector: str | Path, run: Path, split: str) -> list[dict[str, Any]]:
     from b2ff_gym.jobs import load_done
+    from b2ff_policy.leaderboard import row_key
     from b2ff_policy.selector.data import load_groups
     from b2ff_policy.selector.train import load_selector
 
     model, meta = load_selector(selector)
     offsets = tuple(meta["model"]["offsets"])
-    rows = load_done(run / "episodes.jsonl", lambda r: (r["policy"], r["instance"], r["rule"], r["seed"]))
+    rows = load_done(run / "episodes.jsonl", row_key)
     groups = {(g.suite, g.instance): g for g in load_groups(sorted(run.glob(f"oracle_*_{split}.hdf5")))}
     out = []
     for (pol, inst, rule, seed), r in sorted(rows.items()):

@@ -180,12 +180,19 @@ def test_real_short_leaderboard_run_and_resume(tmp_path):
 
 def test_resuming_into_rows_without_a_fingerprint_is_refused(tmp_path):
     from b2ff_policy.leaderboard import _check_fingerprint
-    from b2ff_policy.policies import PolicySpec
+    from b2ff_policy.policies import make_policy
 
     done = {("reference", "i0", "no-fix", 0): {"instance": "i0", "rule": "no-fix"}}  # no policy_sha
+    made = []
+
+    def policy_of(s):
+        made.append(s)
+        return make_policy("reference", s)
+
     with pytest.raises(ValueError, match="without a fingerprint"):
-        _check_fingerprint(done, PolicySpec.parse("reference"), "Object", "reference", {"i0"}, tmp_path / "e.jsonl")
-    _check_fingerprint(done, PolicySpec.parse("reference"), "Object", "reference", {"other"}, tmp_path / "e.jsonl")
+        _check_fingerprint(done, policy_of, "Object", "reference", {"i0"}, tmp_path / "e.jsonl")
+    _check_fingerprint(done, policy_of, "Object", "reference", {"other"}, tmp_path / "e.jsonl")
+    assert made == []  # no rows of these instances: the policy is not even made
 
 
 def test_collect_labels_needs_the_no_fix_and_oracle_rules(tmp_path):
@@ -199,14 +206,18 @@ def test_collect_labels_needs_the_no_fix_and_oracle_rules(tmp_path):
 
 def test_b2ff_is_left_out_with_a_note_without_a_matching_selector_and_an_error_when_asked_for(tmp_path):
     from b2ff_policy.leaderboard import _with_selector
-    from b2ff_policy.policies import PolicySpec
+    from b2ff_policy.policies import make_policy
     from b2ff_policy.rules import RULES
 
-    spec = PolicySpec.parse("fake_policies:make_fake")  # a third-party policy: no selector trained for it
-    cfg = LeaderboardConfig(out=tmp_path, policy="fake_policies:make_fake")
-    rules, notes = _with_selector(cfg, spec, ["Object"], tuple(RULES))
+    spec = "fake_policies:make_fake"  # a third-party policy: no selector trained for it
+    cfg = LeaderboardConfig(out=tmp_path, policy=spec)
+
+    def policy_of(s):
+        return make_policy(spec, s)
+
+    rules, notes = _with_selector(cfg, policy_of, ["Object"], tuple(RULES))
     assert "b2ff" not in rules and rules == tuple(r for r in RULES if r != "b2ff")
     assert len(notes) == 1 and notes[0].startswith("rule 'b2ff' left out:")
     asked = LeaderboardConfig(out=tmp_path, eval=EvalConfig(rules=("no-fix", "b2ff")))
     with pytest.raises(ValueError, match="rule 'b2ff'"):
-        _with_selector(asked, spec, ["Object"], ("no-fix", "b2ff"))
+        _with_selector(asked, policy_of, ["Object"], ("no-fix", "b2ff"))
