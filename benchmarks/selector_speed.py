@@ -84,10 +84,8 @@ def main(args: Args) -> None:
     cands = FamiliarFutureBank(policy, bank.origin, list(bank.milestones)).candidates(11, cfg.offsets)
     ctx = RecoveryContext(policy, 11, obs, hist, cands, np.random.default_rng(0))
 
-    def encode() -> None:  # the policy's encode of o_f, H_f and C_f, as the rule calls it
-        policy.encode(obs)
-        [policy.encode(o) for o in hist]
-        ctx.encodings()
+    def encode() -> None:  # encode(o_f), encode(H_f), encode(C_f) and the batch of one, as the rule does
+        rule.batch(ctx)
 
     batch = rule.batch(ctx)
 
@@ -120,7 +118,7 @@ def main(args: Args) -> None:
     args.out.write_text(json.dumps(res, indent=1) + "\n")
     table = "\n".join(
         [
-            "| suite | selector | parameters | median ms / trigger | p90 ms | candidates | encode | forward |",
+            "| suite | selector | parameters | median ms / trigger | p90 ms | candidates | encode + batch | forward |",
             "|---|---|---|---|---|---|---|---|",
             f"| {suite} | {res['selector']} | {res['parameters']:,} | {res['median_ms']} | {res['p90_ms']} | "
             + " | ".join(str(parts[k]) for k in ("candidates", "encode", "forward"))

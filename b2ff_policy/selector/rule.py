@@ -90,13 +90,15 @@ class B2FFSelector:
         if not ctx.candidates:
             raise ValueError(f"empty candidate set at f={ctx.f}")
         enc = ctx.policy.encode
+        hist = [np.asarray(enc(o), np.float32) for o in ctx.history]
+        same = bool(ctx.history) and ctx.history[-1] is ctx.obs  # H_f ends with o_f: encode it once
         g = Group(
             suite=self.suite or "",
             instance="",
             type="",
             bin=0,
-            obs=np.asarray(enc(ctx.obs), np.float32),
-            history=np.stack([np.asarray(enc(o), np.float32) for o in ctx.history]),
+            obs=hist[-1] if same else np.asarray(enc(ctx.obs), np.float32),
+            history=np.stack(hist),
             candidates=ctx.encodings().astype(np.float32),
             labels=np.zeros(len(ctx.candidates), bool),
             offsets=np.asarray([c.offset for c in ctx.candidates], np.int64),
