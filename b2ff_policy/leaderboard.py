@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -43,7 +44,7 @@ import tyro
 
 from b2ff_gym.jobs import BACKENDS, load_done, run_jobs
 from b2ff_policy.harness import EvalConfig
-from b2ff_policy.policies import PolicySpec, resolve_factory
+from b2ff_policy.policies import PolicySpec, make_policy, resolve_factory
 from b2ff_policy.rules import is_deployable
 
 TYPES = ("gripper_xy", "object_xy", "object_laydown")
@@ -161,7 +162,7 @@ def _worker(job: _Job) -> list[dict]:
     """One env and one policy per job; instances of one task in a row (a task switch rebuilds the model)."""
     from b2ff_gym.env import B2FFLiberoEnv
     from b2ff_policy.harness import branching_mode, run_instance
-    from b2ff_policy.policies import fingerprint, make_policy
+    from b2ff_policy.policies import fingerprint
     from b2ff_policy.protocol import capabilities
 
     one_torch_thread()
@@ -230,12 +231,7 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     if not suites:
         raise FileNotFoundError("no shipped reference checkpoint: pass --suites and --policy")
     labels = {s: spec.label(s) for s in suites}  # the policy's name in the rows
-    made: dict[str, Any] = {}  # each suite's policy, made once for the checks before any episode
-
-    def policy_of(s: str) -> Any:
-        from b2ff_policy.policies import make_policy
-
-        return made[s] if s in made else made.setdefault(s, make_policy(spec, s))
+    policy_of = functools.cache(lambda s: make_policy(spec, s))  # made once per suite, for the checks below
 
     rules, notes = _with_selector(cfg, policy_of, suites, rules)
     n = per_suite_n(cfg.n, len(suites))

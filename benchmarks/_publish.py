@@ -8,11 +8,13 @@ Each call appends one section headed by the date and the exact command that prod
     ## 2026-12-16 10:35: `python benchmarks/policy_success.py --suites Goal`
 
 so a results file is the history of a measurement, newest last; the README links to these files.
+``show(name, table, args.publish)`` prints the table and publishes it when asked.
 """
 
 from __future__ import annotations
 
 import datetime
+import sys
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -26,3 +28,10 @@ def publish(name: str, markdown: str, argv: list[str], results: Path = RESULTS) 
     with path.open("a") as f:
         f.write(f"\n## {stamp}: `{' '.join(['python', *argv])}`\n\n{markdown.rstrip()}\n")
     return path
+
+
+def show(name: str, markdown: str, publish_it: bool, argv: list[str] | None = None) -> None:
+    """Print ``markdown``; with ``publish_it``, also append it to ``benchmarks/results/<name>.md``."""
+    print(markdown)
+    if publish_it:
+        print(f"appended to {publish(name, markdown, sys.argv if argv is None else argv)}")

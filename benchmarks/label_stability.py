@@ -18,13 +18,12 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import tyro
-from _publish import publish  # benchmarks/_publish.py
+from _publish import show  # benchmarks/_publish.py
 
 
 class PerturbedPolicy:
@@ -124,9 +123,7 @@ def main(args: Args) -> None:
             f"{o1:.1f} / {o2:.1f} |"
         )
     text = "\n".join(lines)
-    print(text)
-    if args.publish:
-        print(f"appended to {publish('label_stability', text, sys.argv)}")
+    show("label_stability", text, args.publish)
 
 
 if __name__ == "__main__":

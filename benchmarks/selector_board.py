@@ -18,12 +18,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import tyro
-from _publish import publish  # benchmarks/_publish.py
+from _publish import show  # benchmarks/_publish.py
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,9 +133,7 @@ def main(args: Args) -> None:
         cells = " | ".join("-" if np.isnan(x) else f"{100 * x:.1f}" for x in diag[s]["rank_success"])
         lines.append(f"| {s} | {diag[s]['contexts']} | {cells} |")
     text = "\n".join(lines)
-    print(text)
-    if args.publish:
-        print(f"appended to {publish('selector_test_board', text, sys.argv)}")
+    show("selector_test_board", text, args.publish)
 
 
 def _kind(labels: list[bool]) -> str:

@@ -9,12 +9,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import tyro
-from _publish import publish  # benchmarks/_publish.py
+from _publish import show  # benchmarks/_publish.py
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,9 +53,7 @@ def main(args: Args) -> None:
     ]
     lines += ["Same validation groups: " + ", ".join(f"{n} {100 * v:.1f}" for n, v in meta["baselines_val"].items())]
     text = "\n".join(lines)
-    print(text)
-    if args.publish:
-        print(f"appended to {publish('selector_training', text, sys.argv)}")
+    show("selector_training", text, args.publish)
 
 
 if __name__ == "__main__":

@@ -14,14 +14,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import tyro
-from _publish import publish  # benchmarks/_publish.py
+from _publish import show  # benchmarks/_publish.py
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +53,7 @@ def main(args: Args) -> None:
     from b2ff_policy.policies import make_policy
     from b2ff_policy.protocol import capabilities
     from b2ff_policy.rules import RecoveryContext, make_rule
+    from b2ff_policy.selector.evaluate import selector_scores
     from b2ff_policy.selector.model import count_parameters
     from b2ff_policy.selector.rule import SHIPPED, selector_mismatch
 
@@ -84,14 +84,13 @@ def main(args: Args) -> None:
     cands = FamiliarFutureBank(policy, bank.origin, list(bank.milestones)).candidates(11, cfg.offsets)
     ctx = RecoveryContext(policy, 11, obs, hist, cands, np.random.default_rng(0))
 
-    def encode() -> None:  # encode(o_f), encode(H_f), encode(C_f) and the batch of one, as the rule does
-        rule.batch(ctx)
+    def encode() -> None:  # encode(o_f), encode(H_f), encode(C_f), as the rule does
+        rule.group(ctx)
 
-    batch = rule.batch(ctx)
+    group = rule.group(ctx)
 
-    def forward() -> None:
-        with torch.no_grad():
-            rule.model(suite, batch)
+    def forward() -> None:  # the batch of one and the selector's forward: the rule's own scoring
+        selector_scores(rule.model, suite, group, rule.offsets)
 
     def median_ms(fn) -> tuple[float, float]:
         fn()
@@ -118,16 +117,14 @@ def main(args: Args) -> None:
     args.out.write_text(json.dumps(res, indent=1) + "\n")
     table = "\n".join(
         [
-            "| suite | selector | parameters | median ms / trigger | p90 ms | candidates | encode + batch | forward |",
+            "| suite | selector | parameters | median ms / trigger | p90 ms | candidates | encode | batch + forward |",
             "|---|---|---|---|---|---|---|---|",
             f"| {suite} | {res['selector']} | {res['parameters']:,} | {res['median_ms']} | {res['p90_ms']} | "
             + " | ".join(str(parts[k]) for k in ("candidates", "encode", "forward"))
             + " |",
         ]
     )
-    print(table)
-    if args.publish:
-        print(f"appended to {publish('selector_speed', table, sys.argv)}")
+    show("selector_speed", table, args.publish)
 
 
 if __name__ == "__main__":

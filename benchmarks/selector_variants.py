@@ -15,12 +15,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import tyro
-from _publish import publish  # benchmarks/_publish.py
+from _publish import show  # benchmarks/_publish.py
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,9 +101,7 @@ def main(args: Args) -> None:
     text = "\n".join(lines)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "variants.json").write_text(json.dumps(res, indent=1) + "\n")
-    print(text)
-    if args.publish:
-        print(f"appended to {publish('selector_variants', text, sys.argv)}")
+    show("selector_variants", text, args.publish)
 
 
 if __name__ == "__main__":

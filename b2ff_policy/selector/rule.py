@@ -81,9 +81,9 @@ class B2FFSelector:
         self.model, meta = load_selector(path)
         self.suite, self.offsets = suite, tuple(meta["model"]["offsets"])
 
-    def batch(self, ctx: Any) -> dict[str, Any]:
-        """The recovery context as the selector's batch of one: encode(o_f), encode(H_f), encode(C_f)."""
-        from b2ff_policy.selector.data import Group, collate
+    def group(self, ctx: Any) -> Any:
+        """The recovery context as a label-free ``Group``: encode(o_f), encode(H_f), encode(C_f)."""
+        from b2ff_policy.selector.data import Group
 
         if self.model is None:
             raise RuntimeError("rule 'b2ff' is not bound: create it with make_rule('b2ff', policy=..., suite=...)")
@@ -92,7 +92,7 @@ class B2FFSelector:
         enc = ctx.policy.encode
         hist = [np.asarray(enc(o), np.float32) for o in ctx.history]
         same = bool(ctx.history) and ctx.history[-1] is ctx.obs  # H_f ends with o_f: encode it once
-        g = Group(
+        return Group(
             suite=self.suite or "",
             instance="",
             type="",
@@ -105,17 +105,14 @@ class B2FFSelector:
             no_fix_success=None,
             policy_sha="",
         )
-        return collate([g], self.offsets)
 
     def select(self, ctx: Any) -> Any:
-        import torch
-
         from b2ff_policy.rules import Selection
+        from b2ff_policy.selector.evaluate import selector_scores
 
-        b = self.batch(ctx)
-        with torch.no_grad():
-            scores = self.model(self.suite, b)["scores"][0, : len(ctx.candidates)]
-        i = int(scores.argmax())
+        # the same scoring as offline evaluation (selector/evaluate.py), so offline = online by construction
+        scores = selector_scores(self.model, self.suite or "", self.group(ctx), self.offsets)
+        i = int(np.argmax(scores))
         return Selection(ctx.candidates[i].milestone, i, [float(x) for x in scores])
 
     def chunk_milestone(self, sel: Any, k: int, obs: Any, ctx: Any) -> Any:

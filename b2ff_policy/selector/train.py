@@ -243,7 +243,7 @@ def train_selector(cfg: SelectorTrainConfig) -> Path:
     meta = {
         "format": "b2ff-selector/1",
         "model": _plain(cfg.model),
-        "train": _plain(dataclasses.replace(cfg, model=SelectorConfig(input_dims=()))),
+        "train": {k: v for k, v in _plain(cfg).items() if k != "model"},  # the model is "model" above
         "seed": best["seed"],
         "lineage": {
             "label_files": [str(f) for f in files],
