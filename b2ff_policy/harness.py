@@ -24,11 +24,13 @@ import copy
 import dataclasses
 import hashlib
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from b2ff_gym.snapshot import find_snapshotable
+from b2ff_policy.draws import DRAW_FROM, ActionNoise, draw_seed
 from b2ff_policy.protocol import ForesightPolicy, Observation, capabilities, check_observations
 from b2ff_policy.recovery import RecoveryConfig, RecoveryWrapper
 from b2ff_policy.rollout import Episode, EpisodeHooks, check_chunk_length, run_episode, start_episode
@@ -49,6 +51,11 @@ class EvalConfig:
     branching: str = "auto"  # shared-prefix branching: auto (on for a deterministic policy) | on | off
     # the b2ff rule's selector checkpoint dir (default: the shipped one, if trained for this policy)
     selector: str | None = None
+    draws: int = 1  # K runs per instance: draw 0 is the run without noise, draws j > 0 add action noise
+    draw_sigma: float = 1e-3  # sigma of the N(0, sigma^2) added to each executed action in draws j > 0
+    # where that noise starts: trigger (the controlled trigger's decision point: the failure context is
+    # the same in every draw) | start (the first step: each draw is a context of its own)
+    draw_from: str = "trigger"
 
     def rule_names(self) -> tuple[str, ...]:
         from b2ff_policy.rules import RULES
@@ -59,6 +66,12 @@ class EvalConfig:
         """Unknown names and values raise here, before any episode runs."""
         if self.branching not in BRANCHING:
             raise ValueError(f"branching {self.branching!r} is not one of {', '.join(BRANCHING)}")
+        if self.draws < 1:
+            raise ValueError(f"draws must be >= 1, got {self.draws}")
+        if not self.draw_sigma >= 0:
+            raise ValueError(f"draw_sigma must be >= 0, got {self.draw_sigma}")
+        if self.draw_from not in DRAW_FROM:
+            raise ValueError(f"draw_from {self.draw_from!r} is not one of {', '.join(DRAW_FROM)}")
         for r in self.rule_names():
             make_rule(r)
         make_trigger(self.trigger)
@@ -89,16 +102,18 @@ class _PauseAtTrigger(EpisodeHooks):
 
 
 class _SharedBranch(EpisodeHooks):
-    """Cuts a branch after its first chunk when a branch holding the same candidate already ran."""
+    """Cuts a branch after its first chunk when a branch of the same draw holding the same candidate
+    already ran (the cache is keyed by (draw, candidate): draws differ after the trigger)."""
 
-    def __init__(self, w: RecoveryWrapper, cache: dict[int, _Run]) -> None:
-        self.w, self.cache, self.key, self.first = w, cache, None, True
+    def __init__(self, w: RecoveryWrapper, cache: dict[tuple[int, int], _Run], draw: int) -> None:
+        self.w, self.cache, self.draw, self.key, self.first = w, cache, draw, None, True
 
     def on_chunk(self, chunk: Any, obs: Observation, info: dict[str, Any]) -> bool:
         if not self.first:
             return False
         self.first = False
-        self.key = _held_candidate(self.w)
+        held = _held_candidate(self.w)
+        self.key = None if held is None else (self.draw, held)
         return self.key is not None and self.key in self.cache
 
 
@@ -112,7 +127,7 @@ def _run(ep: Episode, w: RecoveryWrapper, t0: float) -> _Run:
     return _Run(ep.success, ep.sim_steps, ep.new_sim_steps, ep.info, w, ep.error, time.perf_counter() - t0)
 
 
-def _row(instance: dict[str, Any], rule: str, seed: int, run: _Run, **extra: Any) -> dict[str, Any]:
+def _row(instance: dict[str, Any], rule: str, seed: int, run: _Run, draw: int = 0, **extra: Any) -> dict[str, Any]:
     rec = run.wrapper.record
     fail = run.info.get("failure") or {}
     first = rec.recoveries[0] if rec.recoveries else None
@@ -124,6 +139,7 @@ def _row(instance: dict[str, Any], rule: str, seed: int, run: _Run, **extra: Any
         "bin": instance["failure"]["bin"],
         "rule": rule,
         "seed": seed,
+        "draw": draw,
         "success": run.success and run.error is None,
         "injected": bool(fail.get("injected")),
         "sim_steps": run.sim_steps,
@@ -154,9 +170,34 @@ def rule_seed(seed: int, instance_id: str) -> int:
     return int.from_bytes(digest[:8], "little")
 
 
-def reset_episode(env: Any, w: RecoveryWrapper, instance: dict[str, Any], seed: int) -> tuple[Observation, dict]:
+def reset_episode(
+    env: Any, w: RecoveryWrapper, instance: dict[str, Any], seed: int, policy_seed: int | None = None
+) -> tuple[Observation, dict]:
     """Reset ``env`` to ``instance`` and ``w`` for it (policy seed, task metadata, the rules' rng)."""
-    return start_episode(env, w, instance_options(instance), seed=seed, rule_seed=rule_seed(seed, instance["id"]))
+    return start_episode(
+        env,
+        w,
+        instance_options(instance),
+        seed=seed,
+        policy_seed=policy_seed,
+        rule_seed=rule_seed(seed, instance["id"]),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class _Draw:
+    """How draw ``j`` of one instance differs from draw 0: action noise, or (a policy not declared
+    deterministic) the policy's seed."""
+
+    j: int
+    noise: ActionNoise | None  # None: no action noise (draw 0 of a seed-drawn policy, or seed draws)
+    policy_seed: int | None  # None: the run's seed
+
+    @staticmethod
+    def of(j: int, instance: dict[str, Any], config: EvalConfig, noisy: bool) -> _Draw:
+        if noisy:
+            return _Draw(j, ActionNoise(config.seed, instance["id"], j, config.draw_sigma, config.draw_from), None)
+        return _Draw(j, None, None if j == 0 else draw_seed(config.seed, j))
 
 
 def branching_mode(policy: ForesightPolicy, env: Any, branching: str) -> tuple[bool, str]:
@@ -181,9 +222,16 @@ def branching_mode(policy: ForesightPolicy, env: Any, branching: str) -> tuple[b
 
 
 def run_instance(
-    env: Any, policy: ForesightPolicy, instance: dict[str, Any], config: EvalConfig, *, want_context: bool = False
+    env: Any,
+    policy: ForesightPolicy,
+    instance: dict[str, Any],
+    config: EvalConfig,
+    *,
+    want_context: bool = False,
+    draws: Sequence[int] | None = None,
 ) -> list[dict[str, Any]]:
-    """One row per rule of ``config.rules`` for one instance (env made with ``inject=True, action_chunk=L``).
+    """One row per (draw, rule of ``config.rules``) for one instance (env made with ``inject=True,
+    action_chunk=L``); ``draws`` default ``range(config.draws)``, rows ordered by draw, then rule.
 
     With ``want_context`` the row of a rule that needs the snapshot (the candidate oracle) carries
     ``"_context"``: the recovery context and labels as arrays (``oracle_context``), for the caller to
@@ -198,27 +246,35 @@ def run_instance(
     offline = [r for r, rule in rules.items() if getattr(rule, "needs_snapshot", False)]
     if offline:
         find_snapshotable(env)  # the oracle branches from the failure snapshot: say so before running
+    noisy = capabilities(policy).deterministic  # else the draws come from the policy's seeds
+    ds = [_Draw.of(j, instance, config, noisy) for j in (range(config.draws) if draws is None else draws)]
     if not branched:
-        rows = [_unbranched(env, policy, instance, config, r, bound) for r in rules if r not in offline]
+        rows = [_unbranched(env, policy, instance, config, r, bound, d) for d in ds for r in rules if r not in offline]
         if offline:  # the oracle branches from the failure snapshot in any case
-            rows += _branched(env, policy, instance, config, {r: rules[r] for r in offline}, want_context)
+            rows += _branched(env, policy, instance, config, {r: rules[r] for r in offline}, want_context, ds)
         order = {r: i for i, r in enumerate(rules)}
-        return sorted(rows, key=lambda row: order[row["rule"]])
-    return _branched(env, policy, instance, config, rules, want_context)
+        return sorted(rows, key=lambda row: (row["draw"], order[row["rule"]]))
+    return _branched(env, policy, instance, config, rules, want_context, ds)
 
 
-def run_recovery_episode(env: Any, wrapper: RecoveryWrapper, instance: dict[str, Any], *, seed: int = 0) -> dict:
-    """One instance, start to end, with an already-built wrapper (no branching); one row."""
+def run_recovery_episode(
+    env: Any, wrapper: RecoveryWrapper, instance: dict[str, Any], *, seed: int = 0, draw: _Draw | None = None
+) -> dict:
+    """One instance, start to end, with an already-built wrapper (no branching); one row (of ``draw``,
+    default draw 0)."""
+    d = draw or _Draw(0, None, None)
     t0 = time.perf_counter()
-    obs, info = reset_episode(env, wrapper, instance, seed)
-    run = _run(run_episode(env, wrapper, obs, info), wrapper, t0)
-    return _row(instance, wrapper.rule.name, seed, run, branched=False, prefix_sim_steps=0, reused=False)
+    obs, info = reset_episode(env, wrapper, instance, seed, d.policy_seed)
+    run = _run(run_episode(env, wrapper, obs, info, noise=d.noise), wrapper, t0)
+    return _row(instance, wrapper.rule.name, seed, run, d.j, branched=False, prefix_sim_steps=0, reused=False)
 
 
-def _unbranched(env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, rule: str, bound: dict) -> dict:
+def _unbranched(
+    env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, rule: str, bound: dict, draw: _Draw
+) -> dict:
     made = make_rule(rule, **bound, **rule_options(rule, selector=config.selector))
     w = RecoveryWrapper(policy, made, make_trigger(config.trigger, **bound), config.recovery)
-    return {**run_recovery_episode(env, w, instance, seed=config.seed), "rule": rule}
+    return {**run_recovery_episode(env, w, instance, seed=config.seed, draw=draw), "rule": rule}
 
 
 def _branched(
@@ -228,40 +284,89 @@ def _branched(
     config: EvalConfig,
     rules: dict[str, SelectionRule],
     want_context: bool,
+    draws: Sequence[_Draw],
 ) -> list[dict]:
+    """Every rule of every draw from the failure state. The nominal prefix runs once and its failure
+    snapshot serves every draw when no draw would have perturbed it (action noise from the trigger);
+    otherwise (``draw_from=start``, seed draws, a trigger later than the injection) each draw runs its own."""
     seed = config.seed
-    t0 = time.perf_counter()
     bound = {"policy": policy, "suite": instance.get("suite")}
+    cache: dict[tuple[int, int], _Run] = {}  # (draw, candidate position in C_f) -> its branch
+    shared: _Prefix | None = None
+    rows: list[dict[str, Any]] = []
+    for d in draws:
+        if shared is not None:
+            pre, fresh = shared, False
+        else:
+            pre, fresh = _prefix(env, policy, instance, config, bound, d), True
+            if d.noise is not None and not d.noise.used:
+                shared = pre  # no draw perturbs this prefix: every draw starts from its snapshot
+        rows += _draw_rows(env, instance, config, rules, want_context, d, pre, fresh, cache, seed)
+    return rows
+
+
+@dataclasses.dataclass
+class _Prefix:
+    """The nominal episode up to the decision point where the trigger fires, and its failure snapshot."""
+
+    w0: RecoveryWrapper
+    ep: Episode
+    snap: Any  # None when the episode ended before the trigger fired
+    new_sim_steps: int
+    seconds: float
+
+
+def _prefix(env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, bound: dict, d: _Draw) -> _Prefix:
+    t0 = time.perf_counter()
     w0 = RecoveryWrapper(policy, NoFix(), make_trigger(config.trigger, **bound), config.recovery)
-    obs, info = reset_episode(env, w0, instance, seed)
-    pre = run_episode(env, w0, obs, info, hooks=_PauseAtTrigger(w0))
-    prefix, prefix_seconds = pre.new_sim_steps, time.perf_counter() - t0
-    common = {"branched": True, "prefix_sim_steps": prefix}
-    if not pre.paused:  # the episode ended before the trigger fired: every rule's episode is this one
-        run = _run(pre, w0, t0)
-        run.seconds = prefix_seconds
+    obs, info = reset_episode(env, w0, instance, config.seed, d.policy_seed)
+    pre = run_episode(env, w0, obs, info, hooks=_PauseAtTrigger(w0), noise=d.noise)
+    snap = find_snapshotable(env).snapshot() if pre.paused else None
+    return _Prefix(w0, pre, snap, pre.new_sim_steps, time.perf_counter() - t0)
+
+
+def _draw_rows(
+    env: Any,
+    instance: dict,
+    config: EvalConfig,
+    rules: dict[str, SelectionRule],
+    want_context: bool,
+    d: _Draw,
+    pre: _Prefix,
+    fresh: bool,
+    cache: dict[tuple[int, int], _Run],
+    seed: int,
+) -> list[dict]:
+    """One draw's rows from its prefix; a ``fresh`` prefix's steps and time count on its first row."""
+    common = {"branched": True, "prefix_sim_steps": pre.new_sim_steps}
+    prefix = pre.new_sim_steps if fresh else 0
+    if pre.snap is None:  # the episode ended before the trigger fired: every rule's episode is this one
+        run = _run(pre.ep, pre.w0, 0.0)
+        run.seconds = pre.seconds if fresh else 0.0
         out = []
         for i, (r, rule) in enumerate(rules.items()):
-            row = _row(instance, r, seed, dataclasses.replace(run, new_sim_steps=prefix if i == 0 else 0), **common)
-            out.append({**row, "reused": i > 0, "labels": [] if getattr(rule, "needs_snapshot", False) else None})
+            row = _row(
+                instance, r, seed, dataclasses.replace(run, new_sim_steps=prefix if i == 0 else 0), d.j, **common
+            )
+            reused = i > 0 or not fresh
+            out.append({**row, "reused": reused, "labels": [] if getattr(rule, "needs_snapshot", False) else None})
         return out
     senv = find_snapshotable(env)
-    snap = senv.snapshot()
-    obs_f, info_f = copy.deepcopy(pre.obs), copy.deepcopy(pre.info)
-    cache: dict[int, _Run] = {}  # candidate position in C_f -> its branch
+    obs_f, info_f = pre.ep.obs, pre.ep.info
 
     def branch(rule: SelectionRule) -> tuple[_Run, bool]:
         """``rule``'s episode from the failure state (its first step enters recovery: the rule selects)."""
         t1 = time.perf_counter()
-        senv.restore(snap)
-        w = w0.fork(rule)
-        hook = _SharedBranch(w, cache)
-        ep = run_episode(env, w, copy.deepcopy(obs_f), copy.deepcopy(info_f), hooks=hook)
+        senv.restore(pre.snap)
+        w = pre.w0.fork(rule)
+        hook = _SharedBranch(w, cache, d.j)
+        ep = run_episode(env, w, copy.deepcopy(obs_f), copy.deepcopy(info_f), hooks=hook, noise=d.noise)
         if ep.cut:  # the same episode as the cached branch
             hit = cache[hook.key]  # type: ignore[index]
             w.record.modes = list(hit.wrapper.record.modes)
             return dataclasses.replace(hit, wrapper=w, new_sim_steps=0, seconds=time.perf_counter() - t1), True
-        key = hook.key if not hook.first else _held_candidate(w)  # first chunk invalid: selected all the same
+        held = _held_candidate(w)  # first chunk invalid: selected all the same
+        key = hook.key if not hook.first else (None if held is None else (d.j, held))
         run = _run(ep, w, t1)
         if key is not None:
             cache[key] = run
@@ -270,18 +375,18 @@ def _branched(
     rows: list[dict[str, Any]] = []
     for r, rule in rules.items():
         if getattr(rule, "needs_snapshot", False):
-            rows.append(_offline_row(instance, r, rule, config, branch, want_context, common))
+            rows.append(_offline_row(instance, r, rule, config, branch, want_context, common, d.j))
         else:
             run, reused = branch(rule)
-            rows.append(_row(instance, r, seed, run, reused=reused, **common))
+            rows.append(_row(instance, r, seed, run, d.j, reused=reused, **common))
         if len(rows) == 1:  # the prefix's steps and time are counted once, on the first row
             rows[-1]["new_sim_steps"] += prefix
-            rows[-1]["seconds"] = round(rows[-1]["seconds"] + prefix_seconds, 3)
+            rows[-1]["seconds"] = round(rows[-1]["seconds"] + (pre.seconds if fresh else 0.0), 3)
     return rows
 
 
 def _offline_row(
-    instance: dict, name: str, rule: Any, config: EvalConfig, branch: Any, want_context: bool, common: dict
+    instance: dict, name: str, rule: Any, config: EvalConfig, branch: Any, want_context: bool, common: dict, draw: int
 ) -> dict[str, Any]:
     """A rule that needs the snapshot (the candidate oracle, App. F): one branch per candidate of C_f
     (``rule.branches``), combined by ``rule.outcome``. Per-candidate labels in ``labels`` (C_f order)."""
@@ -295,7 +400,7 @@ def _offline_row(
     success, shown = rule.outcome(labels)
     new = sum(r.new_sim_steps for r in runs)
     run = dataclasses.replace(runs[shown], new_sim_steps=new, seconds=time.perf_counter() - t0)
-    row = _row(instance, name, config.seed, run, reused=False, **common)
+    row = _row(instance, name, config.seed, run, draw, reused=False, **common)
     row["success"] = success
     row["labels"] = labels
     row["candidate_sim_steps"] = [r.sim_steps for r in runs]

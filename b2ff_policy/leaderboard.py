@@ -28,14 +28,13 @@ Writes into ``--out`` (default ``runs/leaderboard``):
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import json
 import math
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -43,9 +42,11 @@ import numpy as np
 import tyro
 
 from b2ff_gym.jobs import BACKENDS, load_done, run_jobs
+from b2ff_policy.draws import noise_label
 from b2ff_policy.harness import EvalConfig
 from b2ff_policy.policies import PolicySpec, make_policy, resolve_factory
 from b2ff_policy.rules import is_deployable
+from b2ff_policy.runs import machine, one_torch_thread, row_key
 
 TYPES = ("gripper_xy", "object_xy", "object_laydown")
 TYPE_SHORT = {"gripper_xy": "Grip.", "object_xy": "Obj.", "object_laydown": "Lay."}
@@ -144,16 +145,11 @@ def mcnemar_exact(b: int, c: int) -> float:
 
 
 # ---------------------------------------------------------------------- workers
-def row_key(r: dict[str, Any]) -> tuple:
-    """A board row's identity in ``episodes.jsonl``: (policy label, instance, rule, seed)."""
-    return (r["policy"], r["instance"], r["rule"], r["seed"])
-
-
 @dataclasses.dataclass(frozen=True)
 class _Job:
     suite: str
     policy: str  # the spec
-    items: list[tuple[dict, tuple[str, ...]]]
+    items: list[tuple[dict, tuple[str, ...], tuple[int, ...]]]  # (instance, rules, draws) to run
     config: EvalConfig
     want_context: bool
 
@@ -166,6 +162,8 @@ def _worker(job: _Job) -> list[dict]:
     from b2ff_policy.protocol import capabilities
 
     one_torch_thread()
+    where = machine()
+    noise = noise_label(job.config.draw_sigma, job.config.draw_from)
     spec = PolicySpec.parse(job.policy)
     label = spec.label(job.suite)
     policy = make_policy(spec, job.suite)
@@ -175,41 +173,18 @@ def _worker(job: _Job) -> list[dict]:
     _, how = branching_mode(policy, env, job.config.branching)
     rows: list[dict] = []
     try:
-        for inst, rules in job.items:
+        for inst, rules, draws in job.items:
             cfg = dataclasses.replace(job.config, rules=rules)
-            for r in run_instance(env, policy, inst, cfg, want_context=job.want_context):
-                rows.append({"policy": label, **r, "policy_sha": fp["sha"], "policy_fingerprint": fp, "branching": how})
+            for r in run_instance(env, policy, inst, cfg, want_context=job.want_context, draws=draws):
+                extra = {"draw_noise": noise} if r["draw"] > 0 else {}  # draw 0 has none
+                rows.append(
+                    {"policy": label, **r, "policy_sha": fp["sha"], "policy_fingerprint": fp, "branching": how}
+                    | extra
+                    | {"machine": where}
+                )
     finally:
         env.close()
     return rows
-
-
-@contextlib.contextmanager
-def single_torch_thread() -> Iterator[None]:
-    """``one_torch_thread`` for a block (or, as a decorator, a call), then the count before it."""
-    before = one_torch_thread()
-    try:
-        yield
-    finally:
-        if before is not None:
-            import torch
-
-            torch.set_num_threads(before)
-
-
-def one_torch_thread() -> int | None:
-    """One intra-op torch thread (where torch is installed); returns the count before, or None.
-
-    Workers share the cores, and the thread count changes a network's float results in their last bits
-    (the reduction order), which can change an episode: every run that must reproduce a row (workers,
-    the qualitative replays) runs with one thread."""
-    try:
-        import torch
-    except ImportError:
-        return None
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    return before
 
 
 def _oracle_path(cfg: LeaderboardConfig, suite: str) -> Path:
@@ -244,23 +219,33 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     # rows are keyed by the policy's label; the fingerprint in them says which version ran them
     for s in suites:
         _check_fingerprint(done, policy_of, s, labels[s], {i["id"] for i in insts[s]}, path)
+    _check_draw_noise(done, noise_label(cfg.eval.draw_sigma, cfg.eval.draw_from), path)
+    draws = range(cfg.eval.draws)
+    per_draw_contexts = cfg.eval.draw_from == "start"  # each draw moved the failure context: its own sample
 
     jobs = []
     for s in suites:
         items = []
         for inst in sorted(insts[s], key=lambda i: (i["task_id"], i["id"])):
-            todo = tuple(r for r in rules if (labels[s], inst["id"], r, seed) not in done)
+            todo = {(r, j) for j in draws for r in rules if (labels[s], inst["id"], r, seed, j) not in done}
             for r in offline:
-                orow = done.get((labels[s], inst["id"], r, seed))
-                if (
-                    orow is not None
-                    and orow.get("labels")  # no labels: the episode ended before the trigger, no sample
-                    and not oracle_data.has_sample(_oracle_path(cfg, s), inst["id"], seed)
-                    and r not in todo
-                ):
-                    todo = (*todo, r)  # its dataset sample is missing: rerun it
+                for j in draws:
+                    orow = done.get((labels[s], inst["id"], r, seed, j))
+                    if (
+                        orow is not None
+                        and orow.get("labels")  # no labels: the episode ended before the trigger, no sample
+                        and not oracle_data.has_sample(
+                            _oracle_path(cfg, s),
+                            inst["id"],
+                            seed,
+                            draw=j if per_draw_contexts else None,
+                            draws=1 if per_draw_contexts else cfg.eval.draws,
+                        )
+                    ):
+                        todo.add((r, j))  # its dataset sample is missing or lacks draws: rerun it
             if todo:
-                items.append((inst, todo))
+                todo_rules = tuple(r for r in rules if any(x == r for x, _ in todo))
+                items.append((inst, todo_rules, tuple(sorted({j for _, j in todo}))))
         per_job = max(1, min(6, -(-len(items) // max(1, cfg.workers))))
         jobs += [
             _Job(s, cfg.policy, items[k : k + per_job], ecfg, bool(offline)) for k in range(0, len(items), per_job)
@@ -269,25 +254,57 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     meta_by_id = {i["id"]: i for s in suites for i in insts[s]}
 
     def store(rows: list[dict]) -> list[dict]:
+        new = {row_key(x): x for x in rows}
+        written: set[tuple] = set()
         for r in rows:
             ctx = r.pop("_context", None)
-            if ctx is not None:
-                inst = meta_by_id[r["instance"]]
-                key = (r["policy"], r["instance"], "no-fix", r["seed"])  # the same context without a fix
-                nofix = next((x for x in rows if row_key(x) == key), None) or done.get(key)
-                attrs = {
-                    "no_fix_success": "" if nofix is None else bool(nofix["success"]),
-                    "instance": r["instance"],
-                    "suite": r["suite"],
-                    "task_id": r["task_id"],
-                    "type": r["type"],
-                    "bin": r["bin"],
-                    "seed": r["seed"],
-                    "policy": r["policy"],
-                    "policy_sha": r["policy_sha"],
-                    "init_state_id": inst["init_state_id"],
-                }
-                oracle_data.write_sample(_oracle_path(cfg, r["suite"]), r["instance"], r["seed"], ctx, attrs)
+            if ctx is None:
+                continue
+            inst = meta_by_id[r["instance"]]
+            # every draw of a context shares o_f, H_f, C_f (noise from the trigger): one sample holds all
+            own = (r["draw"],) if per_draw_contexts else tuple(draws)
+            sample = (r["instance"], own[0] if per_draw_contexts else None)
+            if sample in written:
+                continue
+            written.add(sample)
+
+            def got(rule: str, j: int, r: dict = r) -> dict | None:
+                k = (r["policy"], r["instance"], rule, r["seed"], j)
+                return new.get(k) or done.get(k)
+
+            oracle_rows = [got(r["rule"], j) for j in own]
+            nofix_rows = [got("no-fix", j) for j in own]
+            if any(x is None or len(x["labels"]) != len(r["labels"]) for x in oracle_rows):
+                continue  # a draw is missing (an interrupted run): the next run completes the sample
+            ctx = dict(ctx)
+            ctx["labels"] = np.asarray(oracle_rows[0]["labels"], bool)  # draw 0's (or this draw's)
+            ctx["draw_labels"] = np.asarray([x["labels"] for x in oracle_rows], bool).reshape(len(own), -1)
+            ctx["draws"] = np.asarray(own, np.int64)
+            if all(x is not None for x in nofix_rows):
+                ctx["no_fix_draws"] = np.asarray([x["success"] for x in nofix_rows], bool)
+            attrs = {
+                "no_fix_success": "" if nofix_rows[0] is None else bool(nofix_rows[0]["success"]),
+                "instance": r["instance"] if not per_draw_contexts else oracle_data.context_id(r["instance"], own[0]),
+                "source_instance": r["instance"],
+                "draw": own[0] if per_draw_contexts else -1,  # -1: the sample holds every draw
+                "draw_noise": noise_label(cfg.eval.draw_sigma, cfg.eval.draw_from),
+                "suite": r["suite"],
+                "task_id": r["task_id"],
+                "type": r["type"],
+                "bin": r["bin"],
+                "seed": r["seed"],
+                "policy": r["policy"],
+                "policy_sha": r["policy_sha"],
+                "init_state_id": inst["init_state_id"],
+            }
+            oracle_data.write_sample(
+                _oracle_path(cfg, r["suite"]),
+                r["instance"],
+                r["seed"],
+                ctx,
+                attrs,
+                draw=own[0] if per_draw_contexts else None,
+            )
         return rows
 
     t0 = time.perf_counter()
@@ -374,6 +391,16 @@ def _check_fingerprint(
         )
 
 
+def _check_draw_noise(done: dict, now: str, path: Path) -> None:
+    """Refuse to resume into draws j > 0 made with other noise (another sigma or start)."""
+    other = {r.get("draw_noise") for r in done.values() if int(r.get("draw", 0)) > 0} - {now}
+    if other:
+        raise ValueError(
+            f"{path} holds draws made with other action noise ({', '.join(sorted(map(str, other)))}; now {now}): "
+            "use another --out, or the same --draw-sigma / --draw-from"
+        )
+
+
 def _cell(k: int, n: int) -> dict[str, Any]:
     lo, hi = wilson(k, n)
     return {"k": k, "n": n, "rate": k / n if n else math.nan, "lo": lo, "hi": hi}
@@ -403,7 +430,7 @@ def report(
     uninjected: dict[str, list[str]] = {}
     branching: dict[str, list[str]] = {}
     for s in suites:
-        got = {(i["id"], r): done.get((labels[s], i["id"], r, cfg.eval.seed)) for i in insts[s] for r in rules}
+        got = {(i["id"], r): done.get((labels[s], i["id"], r, cfg.eval.seed, 0)) for i in insts[s] for r in rules}
         missing += sum(v is None for v in got.values())
         uninjected[s] = [
             i["id"] for i in insts[s] if any(got[(i["id"], r)] and not got[(i["id"], r)]["injected"] for r in rules)

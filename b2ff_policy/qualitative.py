@@ -15,10 +15,10 @@ from typing import Any
 import numpy as np
 
 from b2ff_policy.harness import instance_options, reset_episode
-from b2ff_policy.leaderboard import single_torch_thread
 from b2ff_policy.protocol import Observation
 from b2ff_policy.rollout import EpisodeHooks, check_chunk_length, run_episode, start_episode
 from b2ff_policy.rules import is_deployable
+from b2ff_policy.runs import single_torch_thread
 
 BAR = {"joint": (40, 170, 60), "action-only": (240, 140, 20)}
 
@@ -92,7 +92,7 @@ def _filmstrip(env, policy, inst, cfg, done, label, summary, rules, ep, shown_ru
 
     obs0, _ = start_episode(env, policy, instance_options(inst), seed=cfg.eval.seed)
     bank = FamiliarFutureBank.build(policy, obs0, cfg.eval.recovery.bank.size)
-    row = lambda r: done.get((label, inst["id"], r, cfg.eval.seed))  # noqa: E731
+    row = lambda r: done.get((label, inst["id"], r, cfg.eval.seed, 0))  # noqa: E731
     anyrow = next((row(r) for r in rules if row(r) and row(r).get("candidate_indices")), None)
     cands = list(anyrow["candidate_indices"]) if anyrow else []
     if cands:
@@ -153,7 +153,7 @@ def write_qualitative(
     for s in suites:
         policy = make_policy(cfg.policy, s)
         oracle = _labelling_rule(rules)
-        oracle_rows = {i["id"]: done.get((labels[s], i["id"], oracle, cfg.eval.seed)) for i in insts[s]}
+        oracle_rows = {i["id"]: done.get((labels[s], i["id"], oracle, cfg.eval.seed, 0)) for i in insts[s]}
         best = _best_rule(summary, s, rules)
         shown = [r for r in ("no-fix", best) if r is not None and r in rules]
         if not shown:
@@ -182,7 +182,7 @@ def write_qualitative(
                     ep = record_episode(env, w, inst, cfg.eval.seed)
                     mp4 = qdir / f"{inst['id']}_{r}.mp4"
                     imageio.mimsave(mp4, ep["frames"], fps=20, macro_block_size=1)
-                    row = done.get((labels[s], inst["id"], r, cfg.eval.seed))
+                    row = done.get((labels[s], inst["id"], r, cfg.eval.seed, 0))
                     same = row is not None and row["success"] == ep["success"] and row["sim_steps"] == ep["sim_steps"]
                     entry["videos"].append(
                         {

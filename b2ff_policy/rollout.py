@@ -13,6 +13,7 @@ reason recorded, and the run goes on.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -102,12 +103,15 @@ def run_episode(
     *,
     hooks: EpisodeHooks | None = None,
     per_action: bool = False,
+    noise: Callable[[np.ndarray, dict[str, Any]], np.ndarray] | None = None,
 ) -> Episode:
     """Step ``policy`` from (obs, info) until the episode ends or a hook stops it.
 
     ``env`` runs one chunk per ``step`` (made with ``action_chunk=policy.chunk_length``), or, with
     ``per_action``, one action per ``step`` (``action_chunk=None``: e.g. to render every frame); the
-    episode's sim steps are read from ``info["episode_sim_steps"]``.
+    episode's sim steps are read from ``info["episode_sim_steps"]``. ``noise(chunk, info)`` (a
+    ``draws.ActionNoise``) gives the chunk the env executes, after the policy's chunk is validated and
+    shown to ``hooks.on_chunk``.
     """
     hooks = hooks or EpisodeHooks()
     length = policy.chunk_length
@@ -127,6 +131,8 @@ def run_episode(
             return done(True, False, f"policy returned an invalid chunk: {problem}")
         if hooks.on_chunk(a, obs, info):
             return done(False, False, cut=True)
+        if noise is not None:
+            a = noise(a, info)
         term = trunc = False
         for row in a if per_action else (a,):
             obs, _, term, trunc, info = env.step(row)
@@ -140,11 +146,19 @@ def run_episode(
 
 
 def start_episode(
-    env: Any, policy: Policy, options: dict[str, Any], *, seed: int = 0, **reset_kw: Any
+    env: Any,
+    policy: Policy,
+    options: dict[str, Any],
+    *,
+    seed: int = 0,
+    policy_seed: int | None = None,
+    **reset_kw: Any,
 ) -> tuple[Observation, dict[str, Any]]:
-    """``env.reset(seed, options)``, then ``policy.reset`` with the instruction, the seed and the task's
-    ``TaskInfo`` (where the policy accepts it); ``reset_kw`` goes to ``policy.reset`` (e.g. ``rule_seed``)."""
+    """``env.reset(seed, options)``, then ``policy.reset`` with the instruction, the seed (``policy_seed``
+    where given: a draw of a policy not declared deterministic) and the task's ``TaskInfo`` (where the
+    policy accepts it); ``reset_kw`` goes to ``policy.reset`` (e.g. ``rule_seed``)."""
     obs, info = env.reset(seed=seed, options=options)
+    seed = seed if policy_seed is None else policy_seed
     suite = options.get("instance", {}).get("suite") or getattr(
         getattr(getattr(env, "unwrapped", env), "suite", None), "name", None
     )

@@ -38,10 +38,10 @@ class Args:
 
 def _run_task(job: tuple[str, str, int, list[int]]) -> list[dict]:
     from b2ff_gym.env import B2FFLiberoEnv
-    from b2ff_policy.leaderboard import one_torch_thread
     from b2ff_policy.policies import PolicySpec, fingerprint, make_policy
     from b2ff_policy.protocol import capabilities
     from b2ff_policy.rollout import run_policy_episode
+    from b2ff_policy.runs import one_torch_thread
 
     one_torch_thread()
     spec, suite, task, inits = job

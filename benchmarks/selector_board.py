@@ -39,7 +39,7 @@ def _mcnemar(done, label_of, suites, insts, a, b, seed=0):
     pairs = []
     for s in suites:
         for i in insts[s]:
-            x, y = done.get((label_of[s], i, a, seed)), done.get((label_of[s], i, b, seed))
+            x, y = done.get((label_of[s], i, a, seed, 0)), done.get((label_of[s], i, b, seed, 0))
             if x and y:
                 pairs.append((x["success"], y["success"]))
     k, m = sum(p and not q for p, q in pairs), sum(q and not p for p, q in pairs)
@@ -49,8 +49,9 @@ def _mcnemar(done, label_of, suites, insts, a, b, seed=0):
 def main(args: Args) -> None:
     from b2ff_gym.jobs import load_done
     from b2ff_policy.harness import EvalConfig
-    from b2ff_policy.leaderboard import LeaderboardConfig, report, row_key
+    from b2ff_policy.leaderboard import LeaderboardConfig, report
     from b2ff_policy.rules import is_deployable
+    from b2ff_policy.runs import row_key
     from b2ff_policy.selector.evaluate import offline_rows, summarize
     from b2ff_policy.selector.rule import SHIPPED
 
@@ -67,7 +68,7 @@ def main(args: Args) -> None:
             if bool(online[k]["success"]) != r["success"]:
                 differ.append(r["instance"])
             continue
-        base = done[(r["policy"], r["instance"], "no-fix", r["seed"])]
+        base = done[(r["policy"], r["instance"], "no-fix", r["seed"], 0)]
         done[k] = {**base, "rule": "b2ff", "success": r["success"]}
     rules = list(dict.fromkeys(k[2] for k in done))
     rules = [r for r in rules if r not in ("b2ff", "oracle")] + ["b2ff", "oracle"]
@@ -75,7 +76,7 @@ def main(args: Args) -> None:
     label_of = {s: next(k[0] for k in done if k[1].startswith(s.lower())) for s in suites}
     ids = {s: sorted({k[1] for k in done if k[1].startswith(s.lower())}) for s in suites}
     insts = {
-        s: [{"id": i, "failure": {"type": done[(label_of[s], i, "no-fix", 0)]["type"]}} for i in ids[s]] for s in suites
+        s: [{"id": i, "failure": {"type": done[(label_of[s], i, "no-fix", 0, 0)]["type"]}} for i in ids[s]] for s in suites
     }
     args.out.mkdir(parents=True, exist_ok=True)
     cfg = LeaderboardConfig(out=args.out, split="test", eval=EvalConfig(rules=tuple(rules)))

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from b2ff_policy.runs import row_key, single_torch_thread
+
 
 def selector_scores(model: Any, suite: str, group: Any, offsets: tuple[int, ...]) -> np.ndarray:
     """(|C_f|,) scores of one group, as the ``b2ff`` rule computes them online."""
@@ -30,7 +32,6 @@ def selector_scores(model: Any, suite: str, group: Any, offsets: tuple[int, ...]
 def offline_rows(selector: str | Path, run: str | Path, split: str = "test") -> list[dict[str, Any]]:
     """One row per (instance) of the label run in ``run`` (a collect-labels or leaderboard out dir with
     ``no-fix`` and ``oracle`` rows): the ``b2ff`` rule's success, chosen candidate position and rank info."""
-    from b2ff_policy.leaderboard import single_torch_thread
 
     with single_torch_thread():  # as the leaderboard's workers score online: the same floats
         return _offline_rows(selector, Path(run), split)
@@ -38,7 +39,6 @@ def offline_rows(selector: str | Path, run: str | Path, split: str = "test") -> 
 
 def _offline_rows(selector: str | Path, run: Path, split: str) -> list[dict[str, Any]]:
     from b2ff_gym.jobs import load_done
-    from b2ff_policy.leaderboard import row_key
     from b2ff_policy.selector.data import load_groups
     from b2ff_policy.selector.train import load_selector
 
@@ -47,10 +47,10 @@ def _offline_rows(selector: str | Path, run: Path, split: str) -> list[dict[str,
     rows = load_done(run / "episodes.jsonl", row_key)
     groups = {(g.suite, g.instance): g for g in load_groups(sorted(run.glob(f"oracle_*_{split}.hdf5")))}
     out = []
-    for (pol, inst, rule, seed), r in sorted(rows.items()):
-        if rule != "no-fix":
+    for (pol, inst, rule, seed, draw), r in sorted(rows.items()):
+        if rule != "no-fix" or draw != 0:  # draw 0: the labels' own context (o_f, C_f) and outcomes
             continue
-        orow = rows.get((pol, inst, "oracle", seed))
+        orow = rows.get((pol, inst, "oracle", seed, 0))
         g = groups.get((r["suite"], inst))
         row = {"suite": r["suite"], "instance": inst, "type": r["type"], "seed": seed, "policy": pol}
         row["injected"] = bool(r["injected"]) and (orow is None or bool(orow["injected"]))

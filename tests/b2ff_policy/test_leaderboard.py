@@ -67,7 +67,7 @@ def test_report_counts_pairs_and_writes_every_file(tmp_path):
             row["new_sim_steps"] = 100 if rule == "no-fix" else 40
             if rule == ORACLE:
                 row["candidate_sim_steps"] = [100, 100]
-            done[("ck", inst["id"], rule, 0)] = row
+            done[("ck", inst["id"], rule, 0, 0)] = row
     sm = report(cfg, ["Object"], {"Object": "ck"}, insts, ("no-fix", "fixed-current", ORACLE), done)
     c = sm["cells"]["fixed-current"]
     assert (c["Object/all"]["k"], c["Object/all"]["n"]) == (5, 6) and c["Object/object_xy"]["k"] == 1
@@ -93,7 +93,7 @@ def test_uninjected_instances_leave_the_rates_and_the_pairs(tmp_path):
     done = {}
     for i, inst in enumerate(insts["Object"]):
         for rule, ok in (("no-fix", nofix[i]), ("fixed-current", fixed[i])):
-            done[("ck", inst["id"], rule, 0)] = {
+            done[("ck", inst["id"], rule, 0, 0)] = {
                 "instance": inst["id"],
                 "rule": rule,
                 "type": inst["failure"]["type"],
@@ -123,7 +123,7 @@ def test_report_says_when_a_suite_ran_unbranched(tmp_path):
         {"Object": "p"},
         insts,
         ("no-fix",),
-        {("p", "x-0", "no-fix", 0): {**row, "branching": why, "sim_steps": 9}},
+        {("p", "x-0", "no-fix", 0, 0): {**row, "branching": why, "sim_steps": 9}},
     )
     assert sm["branching"] == {"Object": [why]}
     assert f"- Object: {why}." in (tmp_path / "leaderboard.md").read_text()
