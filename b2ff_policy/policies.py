@@ -41,14 +41,8 @@ ENTRY_POINT_GROUP = "b2ff.policies"
 DEFAULT_POLICY = "reference"
 
 
-def _reference(suite: str, checkpoint: str | Path | None = None) -> ForesightPolicy:
-    """The CPU reference policy: ``checkpoint`` (default: the suite's shipped one)."""
-    from b2ff_policy.reference.policy import ReferencePolicy, shipped_checkpoint
-
-    return ReferencePolicy.load(checkpoint if checkpoint is not None else shipped_checkpoint(suite))
-
-
-POLICIES: dict[str, Any] = {"reference": _reference}
+# name -> factory, or its "module:factory" (imported when used: the reference policy imports this module)
+POLICIES: dict[str, Any] = {"reference": "b2ff_policy.reference.factory:make_reference"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,7 +94,8 @@ def _entry_points() -> dict[str, Any]:
 def resolve_factory(target: str) -> Any:
     """The factory of a spec's target: registered name, then entry point, then ``module:factory``."""
     if target in POLICIES:
-        return POLICIES[target]
+        found = POLICIES[target]
+        return resolve_factory(found) if isinstance(found, str) else found
     eps = _entry_points()
     if target in eps:
         return eps[target].load()

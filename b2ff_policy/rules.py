@@ -9,56 +9,16 @@ snapshot (``needs_snapshot``), so only the evaluation harness runs it.
 
 from __future__ import annotations
 
-import dataclasses
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
-from b2ff_policy.bank import Candidate
-from b2ff_policy.protocol import ForesightPolicy, JittersMilestones, Milestone, Observation
+from b2ff_policy.protocol import JittersMilestones, Milestone, Observation
 from b2ff_policy.registry import bind, create
+from b2ff_policy.selection import RecoveryContext, Selection, SelectionRule
 from b2ff_policy.selector.rule import B2FFSelector
 
-
-@dataclasses.dataclass
-class RecoveryContext:
-    """What a rule may look at when recovery starts at chunk index f."""
-
-    policy: ForesightPolicy
-    f: int  # recovery entry index (decision chunks, 1-based)
-    obs: Observation  # o_f
-    history: list[Observation]  # H_f: the last observations at decision points (oldest first, o_f last)
-    candidates: list[Candidate]  # C_f
-    rng: np.random.Generator  # seeded per episode
-
-    def encodings(self) -> NDArray[np.float32]:
-        """(|C_f|, D) frozen features of the candidates (App. C.1)."""
-        return np.stack([self.policy.encode(c.milestone) for c in self.candidates])
-
-
-@dataclasses.dataclass
-class Selection:
-    """A rule's decision: ``milestone`` held for the window (None: stay nominal, i.e. no recovery);
-    ``candidate`` its position in C_f (None when not from the bank); ``scores`` per candidate if any."""
-
-    milestone: Milestone | None
-    candidate: int | None = None
-    scores: list[float] | None = None
-
-
-class SelectionRule(Protocol):
-    """Chooses the recovery visual condition. ``chunk_milestone`` may vary it per recovery chunk."""
-
-    name: str
-    uses_bank: bool
-    holds_selection: bool  # chunk_milestone is the selected milestone for every chunk (paper rules)
-
-    def select(self, ctx: RecoveryContext) -> Selection: ...
-
-    def chunk_milestone(self, sel: Selection, k: int, obs: Observation, ctx: RecoveryContext) -> Milestone:
-        """The milestone for recovery chunk k (0-based) of the window: v* for every paper rule."""
-        ...
+__all__ = ["RecoveryContext", "Selection", "SelectionRule"]  # the rule protocol, defined below the rules
 
 
 class _Rule:

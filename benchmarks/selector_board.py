@@ -34,7 +34,7 @@ class Args:
 
 
 def _mcnemar(done, label_of, suites, insts, a, b, seed=0):
-    from b2ff_policy.leaderboard import mcnemar_exact
+    from b2ff_policy.stats import mcnemar_exact
 
     pairs = []
     for s in suites:
@@ -48,8 +48,9 @@ def _mcnemar(done, label_of, suites, insts, a, b, seed=0):
 
 def main(args: Args) -> None:
     from b2ff_gym.jobs import load_done
+    from b2ff_policy.board import report
     from b2ff_policy.harness import EvalConfig
-    from b2ff_policy.leaderboard import LeaderboardConfig, report
+    from b2ff_policy.leaderboard import LeaderboardConfig
     from b2ff_policy.rules import is_deployable
     from b2ff_policy.runs import row_key
     from b2ff_policy.selector.evaluate import offline_rows, summarize
@@ -76,7 +77,8 @@ def main(args: Args) -> None:
     label_of = {s: next(k[0] for k in done if k[1].startswith(s.lower())) for s in suites}
     ids = {s: sorted({k[1] for k in done if k[1].startswith(s.lower())}) for s in suites}
     insts = {
-        s: [{"id": i, "failure": {"type": done[(label_of[s], i, "no-fix", 0, 0)]["type"]}} for i in ids[s]] for s in suites
+        s: [{"id": i, "failure": {"type": done[(label_of[s], i, "no-fix", 0, 0)]["type"]}} for i in ids[s]]
+        for s in suites
     }
     args.out.mkdir(parents=True, exist_ok=True)
     cfg = LeaderboardConfig(out=args.out, split="test", eval=EvalConfig(rules=tuple(rules)))

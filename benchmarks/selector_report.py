@@ -1,5 +1,6 @@
-"""A trained selector's lineage as tables: the label mix it learned from, stage 1's accuracies and each
-seed's validation top-1 next to fixed rules on the same validation groups (train split only).
+"""A trained selector's lineage as tables: the label mix it learned from, the learnable ceiling of that
+label set (over its noise draws, ``benchmarks/label_ceiling.py``), stage 1's accuracies and each seed's
+validation top-1 next to fixed rules on the same validation groups (train split only).
 
     python benchmarks/selector_report.py --selector b2ff_policy/checkpoints/selectors/reference \
         --labels runs/labels/train --publish
@@ -14,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 from _publish import show  # benchmarks/_publish.py
+from label_ceiling import describe  # benchmarks/label_ceiling.py
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,6 +30,13 @@ def main(args: Args) -> None:
     lines = []
     if (args.labels / "labels.md").exists():
         lines += [(args.labels / "labels.md").read_text().split("\n", 2)[2].strip(), ""]
+    if sorted(args.labels.glob("oracle_*_train.hdf5")):
+        lines += [
+            "Learnable ceiling of these labels:",
+            "",
+            describe(args.labels, "train").split("\n", 1)[1].strip(),
+            "",
+        ]
     g = meta["lineage"]["groups"]
     lines += [
         f"Groups: {g['train']} train, {g['val']} validation (split by instance, "

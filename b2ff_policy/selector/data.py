@@ -36,6 +36,17 @@ class Group:
     offsets: NDArray[np.int64]  # (C,) delta of each candidate
     no_fix_success: bool | None  # the same context without a fix
     policy_sha: str
+    # over noise draws (``--draws K``; K = 1 for a file of one draw): each candidate's success rate and
+    # no-fix's (None when no-fix did not run); ``labels`` stays draw 0's
+    rates: NDArray[np.float64] | None = None  # (C,)
+    no_fix_rate: float | None = None
+    draws: int = 1  # K
+
+    def __post_init__(self) -> None:
+        if self.rates is None:
+            object.__setattr__(self, "rates", self.labels.astype(np.float64))
+        if self.no_fix_rate is None and self.no_fix_success is not None and self.draws == 1:
+            object.__setattr__(self, "no_fix_rate", float(self.no_fix_success))
 
     @property
     def kind(self) -> str:
@@ -55,6 +66,8 @@ def load_groups(paths: Sequence[str | Path]) -> list[Group]:
                 continue
             a = s["attrs"]
             nf = a.get("no_fix_success", "")
+            dl = np.asarray(s["draw_labels"], bool)
+            nfd = s.get("no_fix_draws")
             out.append(
                 Group(
                     suite=str(a["suite"]),
@@ -68,6 +81,9 @@ def load_groups(paths: Sequence[str | Path]) -> list[Group]:
                     offsets=np.asarray(s["candidate_offsets"], np.int64),
                     no_fix_success=None if isinstance(nf, str) else bool(nf),
                     policy_sha=str(a.get("policy_sha", "")),
+                    rates=dl.mean(axis=0),
+                    no_fix_rate=None if nfd is None else float(np.mean(nfd)),
+                    draws=len(dl),
                 )
             )
     return out

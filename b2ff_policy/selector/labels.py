@@ -34,7 +34,12 @@ class LabelsConfig:
     """Collect the selector's counterfactual labels (paper App. D.3): no-fix and every candidate per context."""
 
     board: Annotated[LeaderboardConfig, tyro.conf.arg(name="")] = LeaderboardConfig(
-        split="train", n=0, qualitative=0, eval=EvalConfig(rules=LABEL_RULES), out=Path("runs/labels/train")
+        split="train",
+        n=0,
+        qualitative=0,
+        eval=EvalConfig(rules=LABEL_RULES),
+        out=Path("runs/labels/train"),
+        oracle_draws=True,  # with --draws K: every candidate's outcome in every draw (soft labels)
     )
 
 
@@ -42,6 +47,7 @@ def collect_labels(cfg: LabelsConfig) -> dict[str, Any]:
     """Run (or resume) the label board and write the per-suite label report; returns it."""
     from b2ff_policy.leaderboard import run_leaderboard
     from b2ff_policy.oracle_data import label_mix, load_oracle_dataset
+    from b2ff_policy.selector.ceiling import ceiling_markdown, label_ceiling
 
     board = cfg.board
     missing = [r for r in LABEL_RULES if r not in board.eval.rule_names()]
@@ -63,8 +69,13 @@ def collect_labels(cfg: LabelsConfig) -> dict[str, Any]:
             "candidates_per_context": sum(len(x["labels"]) for x in samples) / len(samples) if samples else 0.0,
             "file": str(path),
         }
+    files = [Path(r["file"]) for r in report["suites"].values() if Path(r["file"]).exists()]
+    if board.eval.draws > 1 and files:  # how much of the oracle's headroom is real (over the draws)
+        report["ceiling"] = label_ceiling(files)
     (board.out / "labels.json").write_text(json.dumps(report, indent=1) + "\n")
     text = _markdown(report)
+    if "ceiling" in report:
+        text += "\n" + ceiling_markdown(report["ceiling"], title=f"## Over {board.eval.draws} draws")
     (board.out / "labels.md").write_text(text)
     print(text)
     return report

@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from b2ff_policy.selection import Selection
+
 # the shipped selector of the reference policy (one for the four suites)
 SHIPPED = Path(__file__).resolve().parent.parent / "checkpoints" / "selectors" / "reference"
 
@@ -107,7 +109,6 @@ class B2FFSelector:
         )
 
     def select(self, ctx: Any) -> Any:
-        from b2ff_policy.rules import Selection
         from b2ff_policy.selector.evaluate import selector_scores
 
         # the same scoring as offline evaluation (selector/evaluate.py), so offline = online by construction

@@ -8,8 +8,10 @@ import math
 
 import pytest
 
+from b2ff_policy.board import report
 from b2ff_policy.harness import EvalConfig
-from b2ff_policy.leaderboard import LeaderboardConfig, balanced, mcnemar_exact, per_suite_n, report, wilson
+from b2ff_policy.leaderboard import LeaderboardConfig, balanced, per_suite_n
+from b2ff_policy.stats import mcnemar_exact, wilson
 
 ORACLE = "oracle"  # the candidate oracle (rules.CandidateOracle)
 
@@ -75,9 +77,10 @@ def test_report_counts_pairs_and_writes_every_file(tmp_path):
     assert (t["rule_only"], t["no_fix_only"]) == (3, 0) and t["p"] == pytest.approx(0.25)
     assert sm["sim_steps"]["executed"] == 6 * 180 and sm["sim_steps"]["independent"] == 6 * 400
     md = (tmp_path / "leaderboard.md").read_text()
-    assert "| fixed-current | 83.3 [44–97]" in md and "**oracle**" in md
+    assert "| fixed-current | 83.3 [44–97]" in md and "**oracle (C_f)**" in md and "**oracle (C_f ∪ no-fix)**" in md
+    assert "## Over" not in md  # one draw: no board over draws
     rows = list(csv.DictReader(open(tmp_path / "leaderboard.csv")))
-    assert len(rows) == 3 * 4 and {r["rule"] for r in rows} == {"no-fix", "fixed-current", ORACLE}
+    assert len(rows) == 4 * 4 and {r["rule"] for r in rows} == {"no-fix", "fixed-current", ORACLE, "oracle+no-fix"}
     assert json.loads((tmp_path / "leaderboard.json").read_text())["instances"] == {"Object": 6}
     assert (tmp_path / "success_by_type.png").stat().st_size > 10_000
 

@@ -129,8 +129,9 @@ def test_critic_and_actor_losses_against_hand_computation():
     assert float(actor_loss(s, q1, q2, v, w, 0.05)) == pytest.approx(want, rel=1e-6)
 
 
-def _fake_labels(path, n=24, d=D, suite="Object", seed=0, sha="abc"):
-    """A collect-labels file of ``n`` synthetic groups whose successful candidate is the one nearest o_f."""
+def _fake_labels(path, n=24, d=D, suite="Object", seed=0, sha="abc", draws=1):
+    """A collect-labels file of ``n`` synthetic groups whose successful candidate is the one nearest o_f;
+    with ``draws`` K > 1, draws 1.. of every candidate and of no-fix are coin flips (soft labels)."""
     import numpy as np
 
     from b2ff_policy.oracle_data import write_sample
@@ -151,8 +152,13 @@ def _fake_labels(path, n=24, d=D, suite="Object", seed=0, sha="abc"):
             "obs_encoding": obs,
             "history_encodings": rng.normal(size=(2 + i % 3, d)).astype(np.float32),
         }
+        if draws > 1:
+            extra = np.random.default_rng(1000 + i).random((draws - 1, c + 1)) < 0.5
+            arrays["draw_labels"] = np.concatenate([labels[None], extra[:, :c]])
+            arrays["no_fix_draws"] = np.concatenate([[i % 3 == 0], extra[:, c]])
+            arrays["draws"] = np.arange(draws)
         attrs = {"instance": f"inst-{i:03d}", "suite": suite, "type": "object_xy", "bin": 1, "policy_sha": sha}
-        write_sample(path, f"inst-{i:03d}", 0, arrays, {**attrs, "no_fix_success": bool(i % 3 == 0)})
+        write_sample(path, f"inst-{i:03d}", 0, arrays, {**attrs, "no_fix_success": bool(i % 3 == 0), "draw": -1})
 
 
 def test_data_split_is_by_instance_and_collate_pads_right_aligned_history(tmp_path):
@@ -171,6 +177,51 @@ def test_data_split_is_by_instance_and_collate_pads_right_aligned_history(tmp_pa
     assert b["candidate_valid"][0].tolist() == [True, True, True, False, False]  # group 0 has 3 candidates
     with pytest.raises(ValueError, match="one suite"):
         collate([g0, dataclasses.replace(g0, suite="Goal")])
+
+
+def test_groups_carry_rates_over_draws_and_format_1_files_load_as_one_draw(tmp_path):
+    import h5py
+    import numpy as np
+
+    from b2ff_policy.oracle_data import load_oracle_dataset
+    from b2ff_policy.selector.data import load_groups
+
+    _fake_labels(tmp_path / "k4.hdf5", n=6, draws=4)
+    raw = load_oracle_dataset(tmp_path / "k4.hdf5")
+    for g, r in zip(load_groups([tmp_path / "k4.hdf5"]), raw, strict=True):
+        assert g.draws == 4 and g.labels.tolist() == r["draw_labels"][0].tolist()  # labels: draw 0
+        np.testing.assert_allclose(g.rates, r["draw_labels"].mean(axis=0))
+        assert g.no_fix_rate == pytest.approx(r["no_fix_draws"].mean())
+    _fake_labels(tmp_path / "v1.hdf5", n=3)
+    with h5py.File(tmp_path / "v1.hdf5", "a") as f:  # as a file of the format before draws
+        f.attrs["format"] = "b2ff-oracle-dataset/1"
+        for name in f:
+            del f[name].attrs["draw"]
+    old = load_oracle_dataset(tmp_path / "v1.hdf5")
+    assert all(x["draw_labels"].shape == (1, len(x["labels"])) and x["draws"].tolist() == [0] for x in old)
+    g = load_groups([tmp_path / "v1.hdf5"])[0]
+    assert g.draws == 1 and g.rates.tolist() == g.labels.astype(float).tolist()
+    assert g.no_fix_rate == float(g.no_fix_success)
+    with h5py.File(tmp_path / "v9.hdf5", "w") as f:
+        f.attrs["format"] = "b2ff-oracle-dataset/9"
+    with pytest.raises(ValueError, match="another b2ff version"):
+        load_oracle_dataset(tmp_path / "v9.hdf5")
+
+
+def test_training_on_soft_labels_files_uses_draw_zero_unchanged(tmp_path):
+    """The existing training reads draw 0's labels: a file with K = 4 draws trains the same bits as the
+    file of draw 0 alone."""
+    from b2ff_policy.selector.train import SelectorTrainConfig, train_selector
+
+    _fake_labels(tmp_path / "one" / "oracle_Object_train.hdf5")
+    _fake_labels(tmp_path / "four" / "oracle_Object_train.hdf5", draws=4)
+    small = SelectorConfig(input_dims=(), width=32, step_hidden=32, heads=4, latents=4)
+    cfg = SelectorTrainConfig(
+        labels=(tmp_path / "one",), model=small, preset="debug", seeds=(0,), out=tmp_path / "a", proxy_init=False
+    )
+    a = train_selector(cfg)
+    b = train_selector(dataclasses.replace(cfg, labels=(tmp_path / "four",), out=tmp_path / "b"))
+    assert (a / "model.safetensors").read_bytes() == (b / "model.safetensors").read_bytes()
 
 
 def test_seeded_training_is_bitwise_reproducible_and_the_checkpoint_round_trips(tmp_path):
