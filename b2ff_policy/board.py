@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from b2ff_policy import stats
+from b2ff_policy.draws import SEED_DRAWS
 from b2ff_policy.rules import is_deployable
 
 TYPES = ("gripper_xy", "object_xy", "object_laydown")
@@ -161,8 +162,11 @@ def report(
                     "hi": dhi,
                     "p": stats.sign_flip_test(d, flips=FLIPS, seed=0),
                 }
-        if ORACLE in rules:
+        seeded = any(x is not None and x.get("draw_noise") == SEED_DRAWS for x in rows.values())
+        if ORACLE in rules and not seeded:  # seed draws move the context: no ceiling
             ceilings[s] = _ceilings(rows, rated, n_draws, with_no_fix=NO_FIX in rules)
+        elif seeded:
+            notes = [*(notes or []), f"{s}: draws from the policy's seeds ({SEED_DRAWS}): contexts move, no ceiling"]
     for r in table_rules:
         rates = [cells[r][f"{s}/all"]["rate"] for s in suites]
         cells[r]["avg"] = {"rate": float(np.mean(rates)) if rates else math.nan}

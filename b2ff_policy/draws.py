@@ -34,6 +34,9 @@ def draw_seed(seed: int, draw: int) -> int:
     return seed if draw == 0 else _hash64(f"draw-seed/{seed}/{draw}") % 2**31
 
 
+SEED_DRAWS = "policy seeds (not declared deterministic: no action noise)"  # how such a policy's rows say it
+
+
 def noise_label(sigma: float, start: str) -> str:
     """What the draws j > 0 of a run are, as its rows record it (a resume with another is refused)."""
     return f"N(0,{sigma:g}^2) from {start}"

@@ -45,7 +45,7 @@ import tyro
 
 from b2ff_gym.jobs import BACKENDS, load_done, run_jobs
 from b2ff_policy.board import TYPES, report, shas, write_markdown
-from b2ff_policy.draws import noise_label
+from b2ff_policy.draws import SEED_DRAWS, noise_label
 from b2ff_policy.harness import EvalConfig
 from b2ff_policy.policies import PolicySpec, make_policy, resolve_factory
 from b2ff_policy.rules import is_deployable
@@ -147,12 +147,12 @@ def _worker(job: _Job) -> list[dict]:
 
     one_torch_thread()
     where = machine()
-    noise = noise_label(job.config.draw_sigma, job.config.draw_from)
     spec = PolicySpec.parse(job.policy)
     label = spec.label(job.suite)
     policy = make_policy(spec, job.suite)
     fp = fingerprint(policy)
     caps = capabilities(policy)
+    noise = noise_label(job.config.draw_sigma, job.config.draw_from) if caps.deterministic else SEED_DRAWS
     env = B2FFLiberoEnv(job.suite, inject=True, obs_mode=caps.obs_mode, action_chunk=policy.chunk_length)
     _, how = branching_mode(policy, env, job.config.branching)
     rows: list[dict] = []
@@ -216,21 +216,21 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
         items = []
         for inst in sorted(insts[s], key=lambda i: (i["task_id"], i["id"])):
             todo = {(r, j) for r in rules for j in draws_of(r) if (labels[s], inst["id"], r, seed, j) not in done}
-            for r in offline:
-                for j in draws_of(r):
-                    orow = done.get((labels[s], inst["id"], r, seed, j))
-                    if (
-                        orow is not None
-                        and orow.get("labels")  # no labels: the episode ended before the trigger, no sample
-                        and not oracle_data.has_sample(
-                            _oracle_path(cfg, s),
-                            inst["id"],
-                            seed,
-                            draw=j if per_draw_contexts else None,
-                            draws=1 if per_draw_contexts else len(oracle_draws),
-                        )
-                    ):
-                        todo.add((r, j))  # its dataset sample is missing or lacks draws: rerun it
+            for r in offline:  # a dataset sample missing or lacking draws: rerun one draw (it gives the context)
+                have = [j for j in draws_of(r) if (done.get((labels[s], inst["id"], r, seed, j)) or {}).get("labels")]
+                need = [
+                    j
+                    for j in (have if per_draw_contexts else have[:1])
+                    if not oracle_data.has_sample(
+                        _oracle_path(cfg, s),
+                        inst["id"],
+                        seed,
+                        draw=j if per_draw_contexts else None,
+                        draws=1 if per_draw_contexts else len(oracle_draws),
+                    )
+                ]
+                if need and (per_draw_contexts or not any(x == r for x, _ in todo)):
+                    todo.update((r, j) for j in need)
             if todo:  # (rules, draws) groups: the draws that need the same rules run in one call
                 by_draw = {j: tuple(r for r in rules if (r, j) in todo) for j in sorted({j for _, j in todo})}
                 groups = dict.fromkeys(by_draw.values())
@@ -383,7 +383,7 @@ def _check_fingerprint(
 
 def _check_draw_noise(done: dict, now: str, path: Path) -> None:
     """Refuse to resume into draws j > 0 made with other noise (another sigma or start)."""
-    other = {r.get("draw_noise") for r in done.values() if int(r.get("draw", 0)) > 0} - {now}
+    other = {r.get("draw_noise") for r in done.values() if int(r.get("draw", 0)) > 0} - {now, SEED_DRAWS}
     if other:
         raise ValueError(
             f"{path} holds draws made with other action noise ({', '.join(sorted(map(str, other)))}; now {now}): "

@@ -141,3 +141,45 @@ def test_bad_draw_settings_fail_before_running():
     for kw, match in (({"draws": 0}, "draws"), ({"draw_sigma": -1.0}, "draw_sigma"), ({"draw_from": "x"}, "draw_from")):
         with pytest.raises(ValueError, match=match):
             EvalConfig(**kw).validate()
+
+
+@pytest.mark.slow
+@pytest.mark.ci_slow
+def test_real_labels_over_draws_resume_and_keep_draw_zero(tmp_path):
+    """On the real env: a K = 2 label run resumed from a K = 1 run runs draw 1 only and completes the
+    sample; draw 0 of a fresh K = 2 run is bitwise the K = 1 run's."""
+    import json
+
+    from b2ff_policy.leaderboard import LeaderboardConfig, run_leaderboard
+    from b2ff_policy.oracle_data import load_oracle_dataset
+
+    def board(out, k):
+        rules = ("no-fix", "oracle")
+        return LeaderboardConfig(
+            suites=("Object",),
+            split="train",
+            n=1,
+            eval=EvalConfig(rules=rules, draws=k),
+            workers=1,
+            qualitative=0,
+            oracle_draws=True,
+            out=out,
+        )
+
+    def rows(out):
+        return [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+
+    run_leaderboard(board(tmp_path / "a", 1))
+    one = rows(tmp_path / "a")
+    sm = run_leaderboard(board(tmp_path / "a", 2))  # resume: draw 1 only
+    both = rows(tmp_path / "a")
+    assert sm["ran_instances"] == 1 and both[: len(one)] == one and [r["draw"] for r in both[len(one) :]] == [1, 1]
+    assert all(r["draw_noise"] == "N(0,0.001^2) from trigger" and r["machine"]["simd"] for r in both[len(one) :])
+    (sample,) = load_oracle_dataset(tmp_path / "a" / "oracle_Object_train.hdf5")
+    oracle = {r["draw"]: r for r in both if r["rule"] == "oracle"}
+    assert sample["draw_labels"].tolist() == [oracle[0]["labels"], oracle[1]["labels"]]
+    assert sample["labels"].tolist() == oracle[0]["labels"] and sample["no_fix_draws"].shape == (2,)
+    run_leaderboard(board(tmp_path / "b", 2))
+    keep = ("instance", "rule", "draw", "success", "sim_steps", "f", "labels", "candidate_sim_steps", "modes")
+    fresh = {(r["rule"], r["draw"]): {k: r.get(k) for k in keep} for r in rows(tmp_path / "b")}
+    assert {(r["rule"], r["draw"]): {k: r.get(k) for k in keep} for r in both} == fresh
