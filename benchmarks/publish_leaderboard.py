@@ -18,6 +18,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from b2ff_policy.board import shown
+
 
 def _label_mix(out: Path, suites: list[str], split: str) -> list[str]:
     """The oracle dataset's label mix per suite: only mixed contexts carry a selection signal."""
@@ -47,11 +49,11 @@ def main() -> None:
     if sm["missing_rows"]:
         sys.exit(f"{args.out}: {sm['missing_rows']} (instance, rule) rows are missing: finish the run first")
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    suites, rules, cells = sm["suites"], sm["rules"], sm["cells"]
+    suites, rules, cells = sm["suites"], sm.get("table_rules", sm["rules"]), sm["cells"]
     head = "| rule | " + " | ".join(f"{s} (n={sm['rated_instances'][s]})" for s in suites) + " | Avg |"
     lines = [head, "|" + "---|" * (len(suites) + 2)]
     for r in rules:
-        row = [r]
+        row = [shown(r)]
         for s in suites:
             c = cells[r][f"{s}/all"]
             t = sm["mcnemar_vs_no_fix"].get(r, {}).get(s)
@@ -66,7 +68,7 @@ def main() -> None:
         f"Shared-prefix branching executed {st['executed']:,} sim steps for episodes that would take "
         f"{st['independent']:,} run independently ({100 * st['saved_fraction']:.1f}% saved).",
     ]
-    md = (args.out / "leaderboard.md").read_text().replace("\n# ", "\n### ").lstrip("# ")
+    md = (args.out / "leaderboard.md").read_text().replace("\n## ", "\n#### ").replace("\n# ", "\n### ").lstrip("# ")
     stamp = datetime.datetime.now().strftime("%Y-%m-%d %H:%M")
     text = (
         f"\n## {stamp}: `{args.out}`, published at git {commit}\n\n"

@@ -62,7 +62,7 @@ def main(args: Args) -> None:
     online = {k: v for k, v in done.items() if k[2] == "b2ff"}
     differ = []
     for r in rows:
-        k = (r["policy"], r["instance"], "b2ff", r["seed"])
+        k = (r["policy"], r["instance"], "b2ff", r["seed"], 0)
         if online:
             if k not in online:
                 raise SystemExit(f"{args.run} has online b2ff rows but none for {r['instance']}: finish that board")
