@@ -374,8 +374,8 @@ def _draws_section(sm: dict[str, Any], rules: list[str], k: int) -> list[str]:
         "",
         f"## Over {k} draws",
         "",
-        f"Draw j > 0 adds N(0, {noise.get('sigma')}²) to every executed action from {_start(noise.get('from'))} "
-        "(the same noise for every rule of a draw). Success averaged over each instance's draws, with a 95% "
+        f"Draw j > 0 adds N(0, {noise.get('sigma')}²) to every executed action from {_start(noise.get('from'))}; "
+        "every rule of a draw meets the same noise. Success averaged over each instance's draws, with a 95% "
         "bootstrap interval over instances (draws stay with their instance); Δ: the paired difference to "
         "`no-fix` of the per-instance means, its paired bootstrap interval and a sign-flip test "
         f"({FLIPS:,} flips, seed 0). A rule shown with fewer draws ran on draw 0 only (K=).",

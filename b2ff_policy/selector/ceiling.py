@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from b2ff_gym.suites import SUITES
 from b2ff_policy import stats
 from b2ff_policy.oracle_data import load_oracle_dataset
 
@@ -68,7 +69,8 @@ def suite_ceilings(tables: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]
     for t in tables:
         by[t["suite"]].append(t)
     out = {}
-    for suite, ts in [*sorted(by.items()), ("all", list(tables))]:
+    order = {name: i for i, name in enumerate(SUITES)}  # the benchmark's suite order, then any other
+    for suite, ts in [*sorted(by.items(), key=lambda kv: (order.get(kv[0], len(order)), kv[0])), ("all", list(tables))]:
         if not ts:
             continue
         with_nf = [t for t in ts if t["no_fix"] is not None]
