@@ -46,7 +46,13 @@ def describe(d: Path, split: str) -> str:
         f"{where}; instances {board.get('instances', '?')}; machine "
         + ", ".join(f"{m['cpu']} ({m['simd']})" for m in board.get("machines", []))
     )
-    return ceiling_markdown(label_ceiling(files), title=head)
+    text = ceiling_markdown(label_ceiling(files), title=head + f"; {board.get('wall_seconds', '?')} s wall")
+    md = (d / "leaderboard.md").read_text() if (d / "leaderboard.md").exists() else ""
+    if "## Over" in md:  # the run's board over draws (over rated instances, not only contexts)
+        section = md[md.index("## Over") : md.index("Per failure type")].strip().split("\n", 1)[1]
+        note = "The run's board over draws (rated instances; where the trigger never fired, the episode)"
+        text += f"\n{note}:\n{section}"
+    return text
 
 
 def main(args: Args) -> None:
