@@ -46,7 +46,9 @@ def describe(d: Path, split: str) -> str:
         f"{where}; instances {board.get('instances', '?')}; machine "
         + ", ".join(f"{m['cpu']} ({m['simd']})" for m in board.get("machines", []))
     )
-    text = ceiling_markdown(label_ceiling(files), title=head + f"; {board.get('wall_seconds', '?')} s wall")
+    if board.get("ran_instances"):  # the run that wrote this report ran episodes (not a report-only resume)
+        head += f"; {board['wall_seconds']} s wall for {board['ran_instances']} instances"
+    text = ceiling_markdown(label_ceiling(files), title=head)
     md = (d / "leaderboard.md").read_text() if (d / "leaderboard.md").exists() else ""
     if "## Over" in md:  # the run's board over draws (over rated instances, not only contexts)
         section = md[md.index("## Over") : md.index("Per failure type")].strip().split("\n", 1)[1]
