@@ -64,13 +64,16 @@ def context_tables(samples: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def suite_ceilings(tables: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per suite (and ``all``: contexts pooled): contexts, K, no-fix and each offset's success over
-    draws, both oracles and both ceiling estimates over C_f and over C_f ∪ {no-fix}, outcome flips."""
+    draws, both oracles and both ceiling estimates over C_f and over C_f ∪ {no-fix}, outcome flips.
+    Where some contexts have K >= 2 draws, those with one draw (a run in progress) are left out."""
     by: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for t in tables:
         by[t["suite"]].append(t)
     out = {}
     order = {name: i for i, name in enumerate(SUITES)}  # the benchmark's suite order, then any other
     for suite, ts in [*sorted(by.items(), key=lambda kv: (order.get(kv[0], len(order)), kv[0])), ("all", list(tables))]:
+        if any(len(t["cand"]) >= 2 for t in ts):  # contexts of one draw (a run in progress) estimate nothing
+            ts = [t for t in ts if len(t["cand"]) >= 2]
         if not ts:
             continue
         with_nf = [t for t in ts if t["no_fix"] is not None]
@@ -79,6 +82,7 @@ def suite_ceilings(tables: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]
         row: dict[str, Any] = {
             "contexts": len(ts),
             "draws": min(len(c) for c in cand),
+            "max_draws": max(len(c) for c in cand),
             "no_fix": float(np.mean([t["no_fix"].mean() for t in with_nf])) if with_nf else math.nan,
             "offsets": {
                 int(o): float(np.mean(v))
@@ -106,8 +110,9 @@ def ceiling_markdown(result: dict[str, dict[str, Any]], *, title: str = "") -> s
     ]
     for suite, r in result.items():
         a, b = r["C_f"], r["C_f+no-fix"] or {}
+        k = r["draws"] if r["draws"] == r.get("max_draws", r["draws"]) else f"{r['draws']}–{r['max_draws']}"
         lines.append(
-            f"| {suite} | {r['contexts']} | {r['draws']} | {p(b.get('flip_share', a['flip_share']))} | "
+            f"| {suite} | {r['contexts']} | {k} | {p(b.get('flip_share', a['flip_share']))} | "
             f"{p(r['no_fix'])} | "
             + " | ".join(p(r["offsets"][o]) for o in OFFSETS)
             + f" | {p(a['oracle_draw0'])} / {p(a['oracle_over_draws'])} | {p(a['ceiling_lodo'])} / "

@@ -116,8 +116,9 @@ def test_label_ceiling_per_suite_and_contexts_from_the_start_stacked_by_source()
 
     whole = sample("g-0", [[0, 1, 0, 0, 0], [0, 1, 0, 0, 1], [0, 1, 0, 0, 0]], [1, 0, 0])
     parts = [sample(f"g-1@draw{j}", [[j == 0, 1, 0, 0, 0]], [0], draw=j, source="g-1") for j in range(3)]
-    tables = context_tables([whole, *parts])
-    assert [t["instance"] for t in tables] == ["g-0", "g-1"] and tables[1]["cand"].shape == (3, 5)
+    lone = sample("g-2", [[1, 0, 0, 0, 0]], [0])  # one draw so far (a run in progress): left out
+    tables = context_tables([whole, *parts, lone])
+    assert [t["instance"] for t in tables] == ["g-0", "g-2", "g-1"] and tables[2]["cand"].shape == (3, 5)
     r = suite_ceilings(tables)["Goal"]
     assert r["contexts"] == 2 and r["draws"] == 3 and r["offsets"][0] == 1.0  # keyed by Delta
     assert r["offsets"][-1] == pytest.approx(1 / 6) and r["offsets"][4] == pytest.approx(1 / 6)
