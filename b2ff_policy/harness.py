@@ -289,7 +289,6 @@ def _branched(
     """Every rule of every draw from the failure state. The nominal prefix runs once and its failure
     snapshot serves every draw when no draw would have perturbed it (action noise from the trigger);
     otherwise (``draw_from=start``, seed draws, a trigger later than the injection) each draw runs its own."""
-    seed = config.seed
     bound = {"policy": policy, "suite": instance.get("suite")}
     cache: dict[tuple[int, int], _Run] = {}  # (draw, candidate position in C_f) -> its branch
     shared: _Prefix | None = None
@@ -301,7 +300,7 @@ def _branched(
             pre, fresh = _prefix(env, policy, instance, config, bound, d), True
             if d.noise is not None and not d.noise.used:
                 shared = pre  # no draw perturbs this prefix: every draw starts from its snapshot
-        rows += _draw_rows(env, instance, config, rules, want_context, d, pre, fresh, cache, seed)
+        rows += _draw_rows(env, instance, config, rules, want_context, d, pre, fresh, cache)
     return rows
 
 
@@ -335,9 +334,9 @@ def _draw_rows(
     pre: _Prefix,
     fresh: bool,
     cache: dict[tuple[int, int], _Run],
-    seed: int,
 ) -> list[dict]:
     """One draw's rows from its prefix; a ``fresh`` prefix's steps and time count on its first row."""
+    seed = config.seed
     common = {"branched": True, "prefix_sim_steps": pre.new_sim_steps}
     prefix = pre.new_sim_steps if fresh else 0
     if pre.snap is None:  # the episode ended before the trigger fired: every rule's episode is this one
