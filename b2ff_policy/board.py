@@ -121,9 +121,7 @@ def report(
                 for j in range(n_draws):
                     rows[(i, ORACLE_NO_FIX, j)] = _oracle_no_fix(rows[(i, ORACLE, j)], rows[(i, NO_FIX, j)])
         missing += sum(rows[(i, r, 0)] is None for i in ids for r in rules)
-        uninjected[s] = [
-            i for i in ids if any(rows[(i, r, 0)] and not rows[(i, r, 0)]["injected"] for r in rules)
-        ]
+        uninjected[s] = [i for i in ids if any(rows[(i, r, 0)] and not rows[(i, r, 0)]["injected"] for r in rules)]
         branching[s] = sorted({x.get("branching") or "" for x in rows.values() if x is not None} - {""})
         for (_, r, _), x in rows.items():  # the steps a run executed count whether or not the instance is rated
             if x is not None and r != ORACLE_NO_FIX:
