@@ -15,6 +15,7 @@ from b2ff_policy.display import ShowBankConfig
 from b2ff_policy.leaderboard import LEADERBOARD_PRESETS, LeaderboardConfig
 from b2ff_policy.reference.dagger import DaggerConfig, TakeoverConfig
 from b2ff_policy.reference.train import TrainConfig
+from b2ff_policy.selector.cv import SelectConfig
 from b2ff_policy.selector.labels import LabelsConfig
 from b2ff_policy.selector.train import SelectorTrainConfig
 
@@ -27,6 +28,7 @@ COMMANDS: dict[str, Command] = {
     "leaderboard": (LeaderboardConfig, "b2ff_policy.leaderboard:run_leaderboard"),
     "collect-labels": (LabelsConfig, "b2ff_policy.selector.labels:collect_labels"),
     "train-selector": (SelectorTrainConfig, "b2ff_policy.selector.train:train_selector"),
+    "select-selector": (SelectConfig, "b2ff_policy.selector.cv:select_selector"),
 }
 PRESETS = {**GYM_PRESETS, "leaderboard": LEADERBOARD_PRESETS}
 

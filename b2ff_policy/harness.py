@@ -117,10 +117,19 @@ class _SharedBranch(EpisodeHooks):
         return self.key is not None and self.key in self.cache
 
 
+NOMINAL = -1  # the branch key of a rule that chose to stay nominal at the trigger (no-fix, an abstention)
+
+
 def _held_candidate(w: RecoveryWrapper) -> int | None:
-    """The position in C_f of the candidate ``w``'s rule holds for the whole window, if it does."""
+    """The position in C_f of the candidate ``w``'s rule holds for the whole window, if it does;
+    ``NOMINAL`` when the rule decided not to recover (no-fix, or b2ff-abstain abstaining): the same
+    episode as the no-fix branch, so it is run once and shared."""
     sel = w.selection
-    return sel.candidate if (sel is not None and w.rule.holds_selection) else None
+    if sel is None:
+        rec = w.record.recoveries
+        stays = rec and not rec[-1]["recovering"] and not w.config.retrigger  # a later window would differ
+        return NOMINAL if stays else None
+    return sel.candidate if w.rule.holds_selection else None
 
 
 def _run(ep: Episode, w: RecoveryWrapper, t0: float) -> _Run:
@@ -149,6 +158,7 @@ def _row(instance: dict[str, Any], rule: str, seed: int, run: _Run, draw: int = 
         "chosen_index": first["candidate_indices"][first["chosen"]] if first and first["chosen"] is not None else None,
         "candidate_indices": first["candidate_indices"] if first else None,
         "scores": first["scores"] if first else None,
+        "abstained": first.get("abstained", False) if first else None,
         "modes": "".join("j" if m == "joint" else "a" for m in rec.modes),
         "bank_seconds": round(rec.bank_seconds, 4),
         "select_seconds": round(first["select_seconds"], 5) if first else None,

@@ -324,29 +324,36 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     return summary
 
 
+LEARNED = ("b2ff", "b2ff-abstain")  # the rules that need a selector trained for the policy
+
+
 def _with_selector(
     cfg: LeaderboardConfig, policy_of: Callable[[str], Any], suites: list[str], rules: tuple[str, ...]
 ) -> tuple[tuple[str, ...], list[str]]:
-    """The ``b2ff`` rule needs a selector trained for this policy on every suite: checked here, before any
+    """The ``b2ff`` rules need a selector trained for this policy on every suite: checked here, before any
     episode. Asked for by name, a missing one is an error; in the default rule set it is left out with a
     note (a third-party policy still gets its board)."""
     from b2ff_policy.selector.rule import find_selector
 
-    if "b2ff" not in rules:
-        return rules, []
-    why = []
-    for s in suites:
-        try:
-            find_selector(policy_of(s), s, cfg.eval.selector)
-        except ValueError as err:
-            why.append(str(err))
-    if not why:
-        return rules, []
-    if cfg.eval.rules:
-        raise ValueError("; ".join(why))
-    note = f"rule 'b2ff' left out: {why[0]}" + (f" (and {len(why) - 1} more suites)" if len(why) > 1 else "")
-    print(note)
-    return tuple(r for r in rules if r != "b2ff"), [note]
+    notes: list[str] = []
+    for rule in LEARNED:
+        if rule not in rules:
+            continue
+        why = []
+        for s in suites:
+            try:
+                find_selector(policy_of(s), s, cfg.eval.selector, rule)
+            except ValueError as err:
+                why.append(str(err))
+        if not why:
+            continue
+        if cfg.eval.rules:
+            raise ValueError("; ".join(why))
+        note = f"rule {rule!r} left out: {why[0]}" + (f" (and {len(why) - 1} more suites)" if len(why) > 1 else "")
+        print(note)
+        notes.append(note)
+        rules = tuple(r for r in rules if r != rule)
+    return rules, notes
 
 
 def default_suites(spec: PolicySpec) -> list[str]:

@@ -177,6 +177,7 @@ class RecoveryWrapper:
             "offset": cands[sel.candidate].offset if sel.candidate is not None else None,
             "scores": sel.scores,
             "recovering": sel.milestone is not None,
+            "abstained": sel.abstained,
             "select_seconds": time.perf_counter() - t0,
         }
         self.record.recoveries.append(entry)

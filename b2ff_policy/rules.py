@@ -16,7 +16,7 @@ import numpy as np
 from b2ff_policy.protocol import JittersMilestones, Milestone, Observation
 from b2ff_policy.registry import bind, create
 from b2ff_policy.selection import RecoveryContext, Selection, SelectionRule
-from b2ff_policy.selector.rule import B2FFSelector
+from b2ff_policy.selector.rule import B2FFAbstain, B2FFSelector
 
 __all__ = ["RecoveryContext", "Selection", "SelectionRule"]  # the rule protocol, defined below the rules
 
@@ -187,6 +187,7 @@ RULES: dict[str, Any] = {
     "visual-nearest": VisualNearest,
     "jittered-nominal": JitteredNominal,
     "b2ff": B2FFSelector,  # the learned selector (Sec. 3.3); bound to a trained selector for the policy
+    "b2ff-abstain": B2FFAbstain,  # the same over C_f + {no-fix} (issue 26): may keep the nominal policy
     "oracle": CandidateOracle,  # upper bound, not deployable: last, so tables list it after the rules
 }
 

@@ -38,6 +38,7 @@ class Selection:
     milestone: Milestone | None
     candidate: int | None = None
     scores: list[float] | None = None
+    abstained: bool = False  # b2ff-abstain chose no-fix from C_f + {no-fix} (milestone None: stay nominal)
 
 
 class SelectionRule(Protocol):

@@ -3,6 +3,7 @@ Overhead": 7.27 ms on GPU; our target <= 2 ms): candidate construction (C_f from
 extension) + encoding + one selector forward, i.e. what the ``b2ff`` rule adds when recovery starts.
 
     python benchmarks/selector_speed.py                       # the shipped selector, Object
+    python benchmarks/selector_speed.py --rule b2ff-abstain --publish
     python benchmarks/selector_speed.py --selector runs/selector --suite Goal --publish
 
 Without a selector trained for the policy it times an untrained one of the same architecture (the
@@ -27,7 +28,8 @@ from _publish import show  # benchmarks/_publish.py
 class Args:
     suite: str = "Object"
     policy: str = "reference"  # policy spec (b2ff_policy.policies)
-    selector: Path | None = None  # default: the shipped one (b2ff_policy/checkpoints/selectors/reference)
+    selector: Path | None = None  # default: the rule's shipped one (b2ff_policy/checkpoints/selectors/)
+    rule: str = "b2ff"  # b2ff | b2ff-abstain
     repeats: int = 300
     out: Path = Path("runs/bench/selector_speed.json")
     publish: bool = False  # append a table to benchmarks/results/selector_speed.md
@@ -53,18 +55,18 @@ def main(args: Args) -> None:
     from b2ff_policy.policies import make_policy
     from b2ff_policy.protocol import capabilities
     from b2ff_policy.rules import RecoveryContext, make_rule
-    from b2ff_policy.selector.evaluate import selector_scores
-    from b2ff_policy.selector.model import count_parameters
-    from b2ff_policy.selector.rule import SHIPPED, selector_mismatch
+    from b2ff_policy.selector.cv import n_params
+    from b2ff_policy.selector.rule import SHIPPED, SHIPPED_ABSTAIN, selector_mismatch
 
     torch.set_num_threads(1)
     suite = get_suite(args.suite).name
     policy = make_policy(args.policy, suite)
-    path, trained = args.selector or SHIPPED, True
+    shipped = SHIPPED_ABSTAIN if args.rule == "b2ff-abstain" else SHIPPED
+    path, trained = args.selector or shipped, True
     tmp = tempfile.TemporaryDirectory()
-    if args.selector is None and selector_mismatch(SHIPPED, policy, suite):
+    if args.selector is None and selector_mismatch(shipped, policy, suite):
         path, trained = _untrained(policy, suite, Path(tmp.name)), False
-    rule = make_rule("b2ff", policy=policy, suite=suite, selector=path)
+    rule = make_rule(args.rule, policy=policy, suite=suite, selector=path)
     env = B2FFLiberoEnv(suite, obs_mode=capabilities(policy).obs_mode, action_chunk=policy.chunk_length)
     obs, info = env.reset(seed=0, options={"task_id": 0, "init_state_id": 0})
     policy.reset(info["instruction"], seed=0)
@@ -89,8 +91,8 @@ def main(args: Args) -> None:
 
     group = rule.group(ctx)
 
-    def forward() -> None:  # the batch of one and the selector's forward: the rule's own scoring
-        selector_scores(rule.model, suite, group, rule.offsets)
+    def forward() -> None:  # the selector's scoring of the group: the rule's own
+        rule.model.scores(group)
 
     def median_ms(fn) -> tuple[float, float]:
         fn()
@@ -107,7 +109,9 @@ def main(args: Args) -> None:
         "suite": suite,
         "policy": args.policy,
         "selector": str(path) if trained else "untrained (same architecture; timing only)",
-        "parameters": count_parameters(rule.model),
+        "rule": args.rule,
+        "kind": json.loads((Path(path) / "config.json").read_text()).get("linear", {}).get("kind", "App. C"),
+        "parameters": n_params(rule.model),
         "median_ms": total[0],
         "p90_ms": total[1],
         "median_ms_parts": parts,
@@ -117,9 +121,9 @@ def main(args: Args) -> None:
     args.out.write_text(json.dumps(res, indent=1) + "\n")
     table = "\n".join(
         [
-            "| suite | selector | parameters | median ms / trigger | p90 ms | candidates | encode | batch + forward |",
-            "|---|---|---|---|---|---|---|---|",
-            f"| {suite} | {res['selector']} | {res['parameters']:,} | {res['median_ms']} | {res['p90_ms']} | "
+            "| suite | rule | selector (kind) | parameters | median ms / trigger | p90 ms | candidates | encode | scoring |",
+            "|---|---|---|---|---|---|---|---|---|",
+            f"| {suite} | {args.rule} | {res['selector']} ({res['kind']}) | {res['parameters']:,} | {res['median_ms']} | {res['p90_ms']} | "
             + " | ".join(str(parts[k]) for k in ("candidates", "encode", "forward"))
             + " |",
         ]

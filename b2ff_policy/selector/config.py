@@ -24,6 +24,9 @@ class SelectorConfig:
     # on the train split's validation groups (benchmarks/results/selector_variants.md), and it is shipped
     offset_embedding: bool = True
     offsets: tuple[int, ...] = (-1, 0, 1, 2, 4)  # Delta, for the offset embedding's index
+    # b2ff-abstain (issue 26): a learned no-fix token as a sixth candidate slot (C_f + {no-fix}); masked
+    # (left out of the batch) the model scores C_f alone, as the paper's b2ff rule
+    abstain_token: bool = False
 
     def dims(self) -> dict[str, int]:
         return dict(self.input_dims)

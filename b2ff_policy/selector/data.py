@@ -41,6 +41,21 @@ class Group:
     rates: NDArray[np.float64] | None = None  # (C,)
     no_fix_rate: float | None = None
     draws: int = 1  # K
+    # where the context comes from (folds are grouped by (suite, task, init state): App. D.3 contexts of one
+    # init state never straddle folds) and f, the recovery entry index; -1 / "" when unknown
+    task_id: int = -1
+    init_state: int = -1
+    f: int = 0
+    source: str = ""  # the instance a --draw-from start context was drawn from (else the instance)
+    outcomes: NDArray[np.float64] | None = None  # (K, C + 1) per draw: each candidate's success, then no-fix's
+
+    def with_draws(self, k: int) -> Group:
+        """The group as if only its first ``k`` draws had run (rates over those; the scaling study)."""
+        if self.outcomes is None or k >= self.draws:
+            return self
+        o = self.outcomes[:k]
+        nf = None if np.isnan(o[:, -1]).any() else float(o[:, -1].mean())
+        return dataclasses.replace(self, rates=o[:, :-1].mean(0), no_fix_rate=nf, draws=k, outcomes=o)
 
     def __post_init__(self) -> None:
         if self.rates is None:
@@ -50,9 +65,27 @@ class Group:
 
     @property
     def kind(self) -> str:
-        if not self.labels.any():
+        """all-fail / all-success / mixed, on the success rates over draws (issue 26: not on one draw)."""
+        r = np.asarray(self.rates)
+        if not (r > 0).any():
             return "all-fail"
-        return "all-success" if self.labels.all() else "mixed"
+        return "all-success" if (r >= 1).all() else "mixed"
+
+    @property
+    def key(self) -> tuple[str, int, int]:
+        """(suite, task, init state): the unit of cross-validation folds and held-out parts."""
+        if self.task_id < 0 or self.init_state < 0:  # an old file without them: the instance stands alone
+            return (
+                self.suite,
+                -1,
+                int.from_bytes(hashlib.sha256((self.source or self.instance).encode()).digest()[:4], "little"),
+            )
+        return (self.suite, self.task_id, self.init_state)
+
+    def option_rates(self) -> NDArray[np.float64]:
+        """(C + 1,) expected success of each option: C_f's candidates, then no-fix (NaN when unknown)."""
+        nf = np.nan if self.no_fix_rate is None else float(self.no_fix_rate)
+        return np.append(np.asarray(self.rates, np.float64), nf)
 
 
 def load_groups(paths: Sequence[str | Path]) -> list[Group]:
@@ -84,9 +117,38 @@ def load_groups(paths: Sequence[str | Path]) -> list[Group]:
                     rates=dl.mean(axis=0),
                     no_fix_rate=None if nfd is None else float(np.mean(nfd)),
                     draws=len(dl),
+                    task_id=int(a.get("task_id", -1)),
+                    init_state=int(a.get("init_state_id", -1)),
+                    f=int(np.asarray(s.get("f", 0))),
+                    source=str(a.get("source_instance", a["instance"])),
+                    outcomes=np.concatenate(
+                        [
+                            dl.astype(np.float64),
+                            (
+                                np.full((len(dl), 1), np.nan)
+                                if nfd is None
+                                else np.asarray(nfd, np.float64).reshape(-1, 1)
+                            ),
+                        ],
+                        axis=1,
+                    ),
                 )
             )
     return out
+
+
+def key_fraction(key: tuple, seed: int) -> float:
+    """A uniform number in [0, 1) from (seed, key): hash-based, so a split does not depend on the order
+    or number of files."""
+    h = hashlib.sha256(f"{seed}/{'/'.join(map(str, key))}".encode()).digest()
+    return int.from_bytes(h[:8], "little") / 2**64
+
+
+def split_by_init_state(groups: Sequence[Group], fraction: float, seed: int) -> tuple[list[Group], list[Group]]:
+    """(rest, held out): every (suite, task, init state) wholly on one side, ``fraction`` of them held out."""
+    rest = [g for g in groups if key_fraction(g.key, seed) >= fraction]
+    held = [g for g in groups if key_fraction(g.key, seed) < fraction]
+    return rest, held
 
 
 def split_by_instance(groups: Sequence[Group], val_fraction: float, seed: int) -> tuple[list[Group], list[Group]]:
@@ -102,9 +164,18 @@ def split_by_instance(groups: Sequence[Group], val_fraction: float, seed: int) -
     return train, val
 
 
-def collate(groups: Sequence[Group], offsets: Sequence[int] = (-1, 0, 1, 2, 4)) -> dict[str, Any]:
+NO_FIX = 99  # the "offset" of the no-fix option (b2ff-abstain's extra slot, after C_f's five)
+
+
+def collate(
+    groups: Sequence[Group], offsets: Sequence[int] = (-1, 0, 1, 2, 4), *, soft: bool = False, abstain: bool = False
+) -> dict[str, Any]:
     """One suite's groups as padded tensors: obs (B, D), history (B, 4, D) + history_valid, candidates
-    (B, 5, D) + candidate_valid, labels (B, 5), offset_index (B, 5) into ``offsets`` (-1: padded)."""
+    (B, 5, D) + candidate_valid, labels (B, 5), offset_index (B, 5) into ``offsets`` (-1: padded).
+
+    ``soft``: labels are the success rates over draws (issue 26) instead of draw 0's labels. ``abstain``:
+    a sixth slot, no-fix (``b2ff-abstain``'s C_f + {no-fix}): zero features, offset ``NO_FIX``, offset index
+    ``len(offsets)`` (the model's learned no-fix token), label the no-fix rate (0 when unknown)."""
     import torch
 
     suites = {g.suite for g in groups}
@@ -112,20 +183,25 @@ def collate(groups: Sequence[Group], offsets: Sequence[int] = (-1, 0, 1, 2, 4)) 
         raise ValueError(f"a batch holds one suite's groups, got {sorted(suites)}")
     d = groups[0].obs.shape[0]
     b = len(groups)
+    slots = MAX_CANDIDATES + int(abstain)
     hist = np.zeros((b, MAX_HISTORY, d), np.float32)
     hv = np.zeros((b, MAX_HISTORY), bool)
-    cand = np.zeros((b, MAX_CANDIDATES, d), np.float32)
-    cv = np.zeros((b, MAX_CANDIDATES), bool)
-    lab = np.zeros((b, MAX_CANDIDATES), np.float32)
-    off = np.full((b, MAX_CANDIDATES), -1, np.int64)
-    delta = np.zeros((b, MAX_CANDIDATES), np.int64)
+    cand = np.zeros((b, slots, d), np.float32)
+    cv = np.zeros((b, slots), bool)
+    lab = np.zeros((b, slots), np.float32)
+    off = np.full((b, slots), -1, np.int64)
+    delta = np.zeros((b, slots), np.int64)
     pos = {o: i for i, o in enumerate(offsets)}
     for i, g in enumerate(groups):
-        h, c = len(g.history), len(g.candidates)
+        h, c = len(g.history), min(len(g.candidates), MAX_CANDIDATES)
+        y = np.asarray(g.rates if soft else g.labels)
         hist[i, MAX_HISTORY - h :], hv[i, MAX_HISTORY - h :] = g.history, True  # right-aligned: o_f last
-        cand[i, :c], cv[i, :c], lab[i, :c] = g.candidates[:MAX_CANDIDATES], True, g.labels[:MAX_CANDIDATES]
-        off[i, :c] = [pos.get(int(o), -1) for o in g.offsets[:MAX_CANDIDATES]]
-        delta[i, :c] = g.offsets[:MAX_CANDIDATES]
+        cand[i, :c], cv[i, :c], lab[i, :c] = g.candidates[:c], True, y[:c]
+        off[i, :c] = [pos.get(int(o), -1) for o in g.offsets[:c]]
+        delta[i, :c] = g.offsets[:c]
+        if abstain:
+            nf = g.no_fix_rate if soft else g.no_fix_success
+            cv[i, -1], off[i, -1], delta[i, -1], lab[i, -1] = True, len(offsets), NO_FIX, float(nf or 0.0)
     t = torch.from_numpy
     return {
         "suite": groups[0].suite,
@@ -137,6 +213,7 @@ def collate(groups: Sequence[Group], offsets: Sequence[int] = (-1, 0, 1, 2, 4)) 
         "labels": t(lab),
         "offset_index": t(off),
         "offsets": t(delta),
+        "abstain": abstain,
     }
 
 

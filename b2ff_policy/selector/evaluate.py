@@ -18,52 +18,88 @@ import numpy as np
 from b2ff_policy.runs import row_key, single_torch_thread
 
 
-def selector_scores(model: Any, suite: str, group: Any, offsets: tuple[int, ...]) -> np.ndarray:
-    """(|C_f|,) scores of one group, as the ``b2ff`` rule computes them online."""
+def selector_scores(model: Any, suite: str, group: Any, offsets: tuple[int, ...], abstain: bool = False) -> np.ndarray:
+    """(|C_f|,) scores of one group, as the ``b2ff`` rule computes them online; with ``abstain``
+    (|C_f| + 1,): C_f's, then no-fix's (the model's no-fix token)."""
     import torch
 
     from b2ff_policy.selector.data import collate
 
+    n = len(group.candidates)
     with torch.no_grad():
-        s = model(suite, collate([group], offsets))["scores"][0, : len(group.candidates)]
+        s = model(suite, collate([group], offsets, abstain=abstain))["scores"][0]
+    s = torch.cat([s[:n], s[-1:]]) if abstain else s[:n]
     return s.numpy().astype(np.float64)
 
 
-def offline_rows(selector: str | Path, run: str | Path, split: str = "test") -> list[dict[str, Any]]:
+class AppCScorer:
+    """The App. C model (``b2ff-selector/1``) as a scorer over C_f + {no-fix}: its logits; no-fix scores
+    -inf unless the model has the no-fix token (``abstain_token``). ``probs``: sigmoid of the logits."""
+
+    def __init__(self, model: Any, offsets: tuple[int, ...]) -> None:
+        self.model, self.offsets = model, offsets
+        self.n_params = sum(p.numel() for p in model.parameters())
+        self.token = bool(getattr(model.cfg, "abstain_token", False))
+
+    @staticmethod
+    def load(path: str | Path) -> AppCScorer:
+        from b2ff_policy.selector.train import load_selector
+
+        model, meta = load_selector(path)
+        return AppCScorer(model, tuple(meta["model"]["offsets"]))
+
+    def scores(self, group: Any) -> np.ndarray:
+        s = selector_scores(self.model, group.suite, group, self.offsets, abstain=self.token)
+        return s if self.token else np.append(s, -np.inf)
+
+    def probs(self, group: Any) -> np.ndarray:
+        return 1.0 / (1.0 + np.exp(-self.scores(group)))
+
+
+def offline_rows(
+    selector: str | Path, run: str | Path, split: str = "test", rule: str = "b2ff"
+) -> list[dict[str, Any]]:
     """One row per (instance) of the label run in ``run`` (a collect-labels or leaderboard out dir with
-    ``no-fix`` and ``oracle`` rows): the ``b2ff`` rule's success, chosen candidate position and rank info."""
+    ``no-fix`` and ``oracle`` rows): the ``b2ff`` (or ``b2ff-abstain``) rule's success, chosen candidate
+    position and rank info; ``expected``: the chosen option's success rate over the run's draws."""
 
     with single_torch_thread():  # as the leaderboard's workers score online: the same floats
-        return _offline_rows(selector, Path(run), split)
+        return _offline_rows(selector, Path(run), split, rule)
 
 
-def _offline_rows(selector: str | Path, run: Path, split: str) -> list[dict[str, Any]]:
+def _offline_rows(selector: str | Path, run: Path, split: str, rule: str) -> list[dict[str, Any]]:
     from b2ff_gym.jobs import load_done
     from b2ff_policy.selector.data import load_groups
-    from b2ff_policy.selector.train import load_selector
+    from b2ff_policy.selector.linear import choose
+    from b2ff_policy.selector.rule import load_scorer
 
-    model, meta = load_selector(selector)
-    offsets = tuple(meta["model"]["offsets"])
+    if rule not in ("b2ff", "b2ff-abstain"):
+        raise ValueError(f"offline scoring is for the b2ff and b2ff-abstain rules, not {rule!r}")
+    scorer = load_scorer(selector)
     rows = load_done(run / "episodes.jsonl", row_key)
     groups = {(g.suite, g.instance): g for g in load_groups(sorted(run.glob(f"oracle_*_{split}.hdf5")))}
     out = []
-    for (pol, inst, rule, seed, draw), r in sorted(rows.items()):
-        if rule != "no-fix" or draw != 0:  # draw 0: the labels' own context (o_f, C_f) and outcomes
+    for (pol, inst, r_name, seed, draw), r in sorted(rows.items()):
+        if r_name != "no-fix" or draw != 0:  # draw 0: the labels' own context (o_f, C_f) and outcomes
             continue
         orow = rows.get((pol, inst, "oracle", seed, 0))
         g = groups.get((r["suite"], inst))
-        row = {"suite": r["suite"], "instance": inst, "type": r["type"], "seed": seed, "policy": pol}
+        row = {"suite": r["suite"], "instance": inst, "type": r["type"], "seed": seed, "policy": pol, "rule": rule}
         row["injected"] = bool(r["injected"]) and (orow is None or bool(orow["injected"]))
         if g is None or not (orow and orow.get("labels")):
-            row.update(success=bool(r["success"]), context=False, chosen=None, rank_success=None)
+            row.update(success=bool(r["success"]), context=False, chosen=None, rank_success=None, abstained=None)
         else:
-            s = selector_scores(model, g.suite, g, offsets)
-            order = np.argsort(-s, kind="stable")
+            s = np.asarray(scorer.scores(g), np.float64)
+            pick = choose(s, rule == "b2ff-abstain")
+            order = np.argsort(-s[:-1], kind="stable")
+            abstained = pick == len(g.candidates)
             row.update(
-                success=bool(g.labels[order[0]]),
+                success=bool(r["success"]) if abstained else bool(g.labels[pick]),
+                expected=float(g.option_rates()[pick]) if g.no_fix_rate is not None or not abstained else None,
                 context=True,
-                chosen=int(order[0]),
-                chosen_offset=int(g.offsets[order[0]]),
+                abstained=bool(abstained),
+                chosen=None if abstained else int(pick),
+                chosen_offset=None if abstained else int(g.offsets[pick]),
                 rank_success=[bool(g.labels[i]) for i in order],  # success of the rank-1..|C_f| candidate
                 oracle=bool(g.labels.any()),
                 no_fix=bool(r["success"]),

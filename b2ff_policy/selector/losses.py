@@ -1,7 +1,9 @@
 """The selector's training objectives (paper App. D), on batches of recovery groups.
 
 Shapes: ``scores``, ``labels``, ``valid`` are (B, C): one row per recovery group, padded candidate slots
-``valid = False`` (they never count). ``labels`` are the counterfactual success labels y_c in {0, 1}.
+``valid = False`` (they never count). ``labels`` are the counterfactual success labels y_c in {0, 1}, or
+(issue 26, soft labels) each option's success rate over noise draws in [0, 1]: the losses keep their
+form, BCE on rates and the grouped objective on the rates normalised over the group.
 """
 
 from __future__ import annotations
@@ -29,7 +31,8 @@ def group_loss(scores: torch.Tensor, labels: torch.Tensor, valid: torch.Tensor) 
     if not bool(has.any()):
         return scores.sum() * 0.0
     masked = scores.masked_fill(~valid, float("-inf"))
-    per = -(y * scores.masked_fill(~valid, 0.0)).sum(1) / n_pos.clamp(min=1) + torch.logsumexp(masked, dim=1)
+    # Y_f = sum of the (soft) labels: no clamp to 1, which would shrink a group whose rates sum below 1
+    per = -(y * scores.masked_fill(~valid, 0.0)).sum(1) / n_pos.clamp(min=1e-12) + torch.logsumexp(masked, dim=1)
     return per[has].mean()
 
 
@@ -41,15 +44,20 @@ def warm_start_loss(
 
 
 def group_kind(labels: torch.Tensor, valid: torch.Tensor, offsets: torch.Tensor) -> list[str]:
-    """Per group: all-fail, all-success, hard-mixed (a success exists, none among offsets -1, 0, +1) or mixed."""
+    """Per group: all-fail, all-success, hard-mixed (a success exists, none among offsets -1, 0, +1) or mixed.
+
+    On success rates over draws (issue 26), a draw-0 label being the K = 1 case: all-fail when every rate
+    is 0, all-success when every rate is 1, hard-mixed when some option succeeds sometimes but offsets
+    -1, 0, +1 never do."""
     out = []
-    for y, v, o in zip(labels.bool(), valid, offsets, strict=True):
+    hard = torch.tensor(HARD_OFFSETS, device=offsets.device)
+    for y, v, o in zip(labels.float(), valid, offsets, strict=True):
         y, o = y[v], o[v]
-        if not bool(y.any()):
+        if not bool((y > 0).any()):
             out.append("all-fail")
-        elif bool(y.all()):
+        elif bool((y >= 1).all()):
             out.append("all-success")
-        elif not bool(y[torch.isin(o, torch.tensor(HARD_OFFSETS, device=o.device))].any()):
+        elif not bool((y[torch.isin(o, hard)] > 0).any()):
             out.append("hard-mixed")
         else:
             out.append("mixed")

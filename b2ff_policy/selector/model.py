@@ -22,6 +22,7 @@ from torch import nn
 
 from b2ff_policy.selector.config import SelectorConfig
 
+MAX_SLOTS = 5  # |C_f| <= |Delta|; a sixth slot is b2ff-abstain's no-fix
 NEG = -1e9  # the logit of an invalid / padded candidate slot (App. C.3)
 __all__ = ["NEG", "Selector", "SelectorConfig", "count_parameters"]
 
@@ -80,6 +81,12 @@ class Selector(nn.Module):
         self.offset = nn.Embedding(len(cfg.offsets), w) if cfg.offset_embedding else None
         if self.offset is not None:
             nn.init.zeros_(self.offset.weight)
+        # the no-fix option's step token h (in place of g_step of a candidate) and, with the offset
+        # embedding, its own offset row; created last: the weights above are initialised as without it
+        self.no_fix = nn.Parameter(torch.zeros(w)) if cfg.abstain_token else None
+        if self.no_fix is not None and cfg.offset_embedding:
+            self.offset = nn.Embedding(len(cfg.offsets) + 1, w)
+            nn.init.zeros_(self.offset.weight)
 
     # -------------------------------------------------------------- projectors (stage 1 trains these)
     def step(self, suite: str, z: torch.Tensor) -> torch.Tensor:
@@ -109,7 +116,12 @@ class Selector(nn.Module):
         candidates = candidates.masked_fill(~candidate_valid[..., None], 0.0)
         h_o = self.step(suite, obs)
         p_h = self.pair_tokens(h_o, self.step(suite, history))
-        q = self.pair_tokens(h_o, self.step(suite, candidates))
+        h_c = self.step(suite, candidates)
+        if candidates.shape[1] > MAX_SLOTS:  # the no-fix slot (collate(abstain=True)): the learned token
+            if self.no_fix is None:
+                raise ValueError("this selector has no no-fix token (abstain_token): it scores C_f only")
+            h_c = torch.cat([h_c[:, :MAX_SLOTS], self.no_fix.expand(h_c.shape[0], 1, -1)], dim=1)
+        q = self.pair_tokens(h_o, h_c)
         if self.offset is not None:
             if offset_index is None:
                 raise ValueError("this selector embeds candidate offsets: pass offset_index")

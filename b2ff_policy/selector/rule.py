@@ -1,5 +1,11 @@
 """The ``b2ff`` rule: v* = argmax_c F_phi(c | o_f, H_f, C_f) (paper Eq. (4), Sec. 3.3) with a trained
-selector (``b2ff train-selector``).
+selector (``b2ff select-selector`` or ``b2ff train-selector``), and ``b2ff-abstain`` (issue 26): the same
+over C_f + {no-fix}, where choosing no-fix executes the nominal policy (the no-fix branch).
+
+A selector dir is either the App. C model (``b2ff-selector/1``) or a simple one (``linear``:
+``b2ff-selector-linear/1``: the best constant per suite, a logistic or an uplift model); the shipped
+ones are what ``b2ff select-selector`` chose and checked on held-out init states. A selector that fell
+back to the constant says so (``note`` in its config.json, printed when the rule binds).
 
 Bound at the start of a run to the policy and suite (``registry.Binds``), it loads the selector given
 by path or, by default, the shipped one (``b2ff_policy/checkpoints/selectors/reference/``) if it was trained on
@@ -16,8 +22,9 @@ import numpy as np
 
 from b2ff_policy.selection import Selection
 
-# the shipped selector of the reference policy (one for the four suites)
+# the shipped selectors of the reference policy (one for the four suites), per rule
 SHIPPED = Path(__file__).resolve().parent.parent / "checkpoints" / "selectors" / "reference"
+SHIPPED_ABSTAIN = SHIPPED.parent / "reference-abstain"
 
 
 def _meta(path: Path) -> dict[str, Any]:
@@ -51,13 +58,24 @@ def selector_mismatch(path: str | Path, policy: Any, suite: str) -> str | None:
     return None
 
 
-def find_selector(policy: Any, suite: str, path: str | Path | None = None) -> Path:
+def find_selector(policy: Any, suite: str, path: str | Path | None = None, rule: str = "b2ff") -> Path:
     """The selector for (policy, suite): ``path`` if given, else the shipped one; a clear error otherwise."""
-    where = Path(path) if path is not None else SHIPPED
+    where = Path(path) if path is not None else (SHIPPED_ABSTAIN if rule == "b2ff-abstain" else SHIPPED)
     why = selector_mismatch(where, policy, suite)
     if why:
-        raise ValueError(f"rule 'b2ff': {why}")
+        raise ValueError(f"rule {rule!r}: {why}")
     return where
+
+
+def load_scorer(path: str | Path) -> Any:
+    """The selector at ``path`` as a scorer: ``scores(group)`` over C_f, then no-fix (see ``linear.choose``)."""
+    from b2ff_policy.selector.evaluate import AppCScorer
+    from b2ff_policy.selector.linear import FORMAT, LinearSelector
+
+    path = Path(path)
+    if _meta(path).get("format") == FORMAT:
+        return LinearSelector.load(path)
+    return AppCScorer.load(path)
 
 
 class B2FFSelector:
@@ -67,28 +85,30 @@ class B2FFSelector:
     uses_bank = True
     holds_selection = True
     needs_snapshot = False
+    abstain = False  # may choose no-fix (b2ff-abstain)
 
     def __init__(self, selector: str | Path | None = None) -> None:
         self.path = selector
         self.model: Any = None
         self.suite: str | None = None
-        self.offsets: tuple[int, ...] = ()
+        self.note = ""
 
     def bind(self, *, policy: Any, suite: str | None) -> None:
-        from b2ff_policy.selector.train import load_selector
-
         if suite is None:
-            raise ValueError("rule 'b2ff' needs the suite its selector serves")
-        path = find_selector(policy, suite, self.path)
-        self.model, meta = load_selector(path)
-        self.suite, self.offsets = suite, tuple(meta["model"]["offsets"])
+            raise ValueError(f"rule {self.name!r} needs the suite its selector serves")
+        path = find_selector(policy, suite, self.path, self.name)
+        self.model = load_scorer(path)
+        self.suite = suite
+        self.note = str(_meta(path).get("note", ""))
 
     def group(self, ctx: Any) -> Any:
         """The recovery context as a label-free ``Group``: encode(o_f), encode(H_f), encode(C_f)."""
         from b2ff_policy.selector.data import Group
 
         if self.model is None:
-            raise RuntimeError("rule 'b2ff' is not bound: create it with make_rule('b2ff', policy=..., suite=...)")
+            raise RuntimeError(
+                f"rule {self.name!r} is not bound: create it with make_rule({self.name!r}, policy=..., suite=...)"
+            )
         if not ctx.candidates:
             raise ValueError(f"empty candidate set at f={ctx.f}")
         enc = ctx.policy.encode
@@ -106,15 +126,28 @@ class B2FFSelector:
             offsets=np.asarray([c.offset for c in ctx.candidates], np.int64),
             no_fix_success=None,
             policy_sha="",
+            f=int(ctx.f),
         )
 
     def select(self, ctx: Any) -> Any:
-        from b2ff_policy.selector.evaluate import selector_scores
+        from b2ff_policy.selector.linear import choose
 
         # the same scoring as offline evaluation (selector/evaluate.py), so offline = online by construction
-        scores = selector_scores(self.model, self.suite or "", self.group(ctx), self.offsets)
-        i = int(np.argmax(scores))
-        return Selection(ctx.candidates[i].milestone, i, [float(x) for x in scores])
+        group = self.group(ctx)
+        scores = np.asarray(self.model.scores(group), np.float64)  # C_f, then no-fix
+        i = choose(scores, self.abstain)
+        shown = [float(x) for x in (scores if self.abstain else scores[:-1])]
+        if i == len(ctx.candidates):  # no-fix: stay nominal (the no-fix branch)
+            return Selection(None, None, shown, abstained=True)
+        return Selection(ctx.candidates[i].milestone, i, shown)
 
     def chunk_milestone(self, sel: Any, k: int, obs: Any, ctx: Any) -> Any:
         return sel.milestone  # held fixed for all W chunks (Algorithm 1)
+
+
+class B2FFAbstain(B2FFSelector):
+    """``b2ff-abstain`` (issue 26): the selector over C_f + {no-fix}; choosing no-fix executes the nominal
+    policy, exactly the no-fix branch. Its shipped selector is ``checkpoints/selectors/reference-abstain``."""
+
+    name = "b2ff-abstain"
+    abstain = True

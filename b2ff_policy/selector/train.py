@@ -71,6 +71,11 @@ class SelectorTrainConfig:
     warm: WarmStartConfig = WarmStartConfig()
     fine: FineTuneConfig = FineTuneConfig()
     fine_tune: bool = True  # run stage 3b after 3a
+    # issue 26: train on each option's success rate over draws (BCE on rates, the grouped objective on
+    # expected success); off: draw 0's labels, as before draws existed
+    soft_labels: bool = True
+    # b2ff-abstain: a sixth slot, no-fix, as a learned token labelled with the no-fix rate
+    abstain: bool = False
     val_fraction: float = 0.2  # of the train groups' instances, for model selection
     seeds: tuple[int, ...] = (0, 1, 2)
     select_last: int = 3  # model selection: validation top-1 averaged over a stage's last epochs
@@ -106,21 +111,22 @@ def label_files(paths: tuple[Path, ...], split: str = "train") -> list[Path]:
     return out
 
 
-def top1(model: Any, groups: list, batch: int = 64) -> float:
-    """Validation top-1 recovery success: the label of each group's highest-scoring candidate."""
+def top1(model: Any, groups: list, batch: int = 64, abstain: bool = False) -> float:
+    """Validation top-1 recovery success: the expected success over draws (the success rate; draw 0's
+    label for a file of one draw) of each group's highest-scoring option."""
     import torch
 
     from b2ff_policy.selector.data import batches, collate
 
     if not groups:
         return float("nan")
-    hits = 0
+    hits = 0.0
     model.eval()
     with torch.no_grad():
         for bg in batches(groups, batch, None):
-            b = collate(bg)
+            b = collate(bg, soft=True, abstain=abstain)
             pick = model(b["suite"], b)["scores"].argmax(1)
-            hits += int(b["labels"].gather(1, pick[:, None]).sum())
+            hits += float(b["labels"].gather(1, pick[:, None]).sum())
     return hits / len(groups)
 
 
@@ -134,9 +140,15 @@ def _step(model: Any, opt: Any, loss: Any, clip: float) -> None:
 
 
 def train_seed(
-    cfg: SelectorTrainConfig, train: list, val: list, seed: int, trajs: list | None = None
+    cfg: SelectorTrainConfig,
+    train: list,
+    val: list,
+    seed: int,
+    trajs: list | None = None,
+    on_epoch: Any = None,
 ) -> tuple[Any, dict[str, Any]]:
-    """Stages 1 (with ``trajs``), 3a and 3b for one seed; returns the final model and per-epoch metrics."""
+    """Stages 1 (with ``trajs``), 3a and 3b for one seed; returns the final model and per-epoch metrics.
+    ``on_epoch(model, metrics)`` after every epoch (early stopping keeps the best state there)."""
     import torch
     from tqdm import tqdm
 
@@ -147,6 +159,11 @@ def train_seed(
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model = Selector(cfg.model)
+    soft, ab = cfg.soft_labels, cfg.abstain
+    if ab:
+        if not cfg.model.abstain_token:
+            raise ValueError("abstain training needs a model with abstain_token")
+        train = [g for g in train if g.no_fix_rate is not None]
     hist: dict[str, Any] = {"warm": [], "fine": []}
     if trajs:
         from b2ff_policy.selector.proxy import train_proxy
@@ -158,12 +175,14 @@ def train_seed(
         model.train()
         losses = []
         for bg in batches(train, w.batch, rng):
-            b = collate(bg)
+            b = collate(bg, soft=soft, abstain=ab)
             out = model(b["suite"], b)
             loss = warm_start_loss(out["scores"], b["labels"], b["candidate_valid"], w.lam_bce, w.lam_group)
             _step(model, opt, loss, w.clip)
             losses.append(float(loss.detach()))
-        hist["warm"].append({"loss": float(np.mean(losses)), "val_top1": top1(model, val)})
+        hist["warm"].append({"loss": float(np.mean(losses)), "val_top1": top1(model, val, abstain=ab)})
+        if on_epoch is not None:
+            on_epoch(model, hist["warm"][-1])
     if cfg.fine_tune:
         f = cfg.fine
         for p in [*model.step_in.parameters(), *model.step_out.parameters()]:
@@ -190,14 +209,18 @@ def train_seed(
             for _ in range(f.steps_per_epoch):
                 gs = by_suite[suites[int(rng.choice(len(suites), p=share))]]
                 pick = rng.choice(len(gs), size=min(f.batch, len(gs)), replace=False)
-                b = collate([gs[i] for i in pick])
+                b = collate([gs[i] for i in pick], soft=soft, abstain=ab)
                 out = model(b["suite"], b)
                 wf = group_weights(b["labels"], b["candidate_valid"], b["offsets"])
                 ls = fine_tune_loss(out, b["labels"], b["candidate_valid"], wf, f.alpha, f.lam_bc)
                 _step(model, opt, ls["loss"], f.clip)
                 for k, v in ls.items():
                     parts[k].append(float(v.detach()))
-            hist["fine"].append({**{k: float(np.mean(v)) for k, v in parts.items()}, "val_top1": top1(model, val)})
+            hist["fine"].append(
+                {**{k: float(np.mean(v)) for k, v in parts.items()}, "val_top1": top1(model, val, abstain=ab)}
+            )
+            if on_epoch is not None:
+                on_epoch(model, hist["fine"][-1])
     return model, hist
 
 

@@ -11,7 +11,8 @@ from b2ff_policy.harness import EvalConfig, run_instance
 from b2ff_policy.rules import deployable_rules
 
 ORACLE = "oracle"
-ONLINE = tuple(r for r in deployable_rules() if r != "b2ff")  # the fixed rules (b2ff: test_selector.py)
+# the fixed rules (b2ff: test_selector.py, b2ff-abstain: test_selector_floor.py)
+ONLINE = tuple(r for r in deployable_rules() if r not in ("b2ff", "b2ff-abstain"))
 ALL = (ORACLE, *ONLINE)  # the oracle first: the rules after it reuse its candidate branches
 SAME = ("success", "sim_steps", "f", "chosen_offset", "chosen_index", "modes", "injected", "error")
 

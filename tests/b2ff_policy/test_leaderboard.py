@@ -219,8 +219,9 @@ def test_b2ff_is_left_out_with_a_note_without_a_matching_selector_and_an_error_w
         return make_policy(spec, s)
 
     rules, notes = _with_selector(cfg, policy_of, ["Object"], tuple(RULES))
-    assert "b2ff" not in rules and rules == tuple(r for r in RULES if r != "b2ff")
-    assert len(notes) == 1 and notes[0].startswith("rule 'b2ff' left out:")
+    assert rules == tuple(r for r in RULES if r not in ("b2ff", "b2ff-abstain"))
+    assert len(notes) == 2 and notes[0].startswith("rule 'b2ff' left out:")
+    assert notes[1].startswith("rule 'b2ff-abstain' left out:")
     asked = LeaderboardConfig(out=tmp_path, eval=EvalConfig(rules=("no-fix", "b2ff")))
     with pytest.raises(ValueError, match="rule 'b2ff'"):
         _with_selector(asked, policy_of, ["Object"], ("no-fix", "b2ff"))

@@ -208,9 +208,10 @@ def test_groups_carry_rates_over_draws_and_format_1_files_load_as_one_draw(tmp_p
         load_oracle_dataset(tmp_path / "v9.hdf5")
 
 
-def test_training_on_soft_labels_files_uses_draw_zero_unchanged(tmp_path):
-    """The existing training reads draw 0's labels: a file with K = 4 draws trains the same bits as the
-    file of draw 0 alone."""
+def test_training_reads_the_rates_and_draw_zero_when_asked(tmp_path):
+    """Soft labels (issue 26): a K = 4 file trains on the rates, not the bits of its draw-0 file; with
+    ``soft_labels`` off it trains the same bits as the file of draw 0 alone; a K = 1 file is the same
+    either way (its rates are its labels)."""
     from b2ff_policy.selector.train import SelectorTrainConfig, train_selector
 
     _fake_labels(tmp_path / "one" / "oracle_Object_train.hdf5")
@@ -219,9 +220,14 @@ def test_training_on_soft_labels_files_uses_draw_zero_unchanged(tmp_path):
     cfg = SelectorTrainConfig(
         labels=(tmp_path / "one",), model=small, preset="debug", seeds=(0,), out=tmp_path / "a", proxy_init=False
     )
-    a = train_selector(cfg)
-    b = train_selector(dataclasses.replace(cfg, labels=(tmp_path / "four",), out=tmp_path / "b"))
-    assert (a / "model.safetensors").read_bytes() == (b / "model.safetensors").read_bytes()
+
+    def weights(name, **kw):
+        return (train_selector(dataclasses.replace(cfg, out=tmp_path / name, **kw)) / "model.safetensors").read_bytes()
+
+    one = weights("a")
+    assert weights("b", labels=(tmp_path / "four",), soft_labels=False) == one
+    assert weights("c", labels=(tmp_path / "four",)) != one
+    assert weights("d", soft_labels=False) == one
 
 
 def test_seeded_training_is_bitwise_reproducible_and_the_checkpoint_round_trips(tmp_path):
