@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
-from pathlib import Path
 
 import tyro
 from _publish import show  # benchmarks/_publish.py

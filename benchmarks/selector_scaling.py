@@ -57,9 +57,12 @@ def main(args: Args) -> None:
     sel, held = split_by_init_state(groups, args.holdout, args.seed)
     held_keys = {g.key for g in held}
     extra = [g for g in extra if g.key not in held_keys]
-    head = "| learner | training set | groups (mean per fold) | b2ff (C_f) | b2ff-abstain | no-fix |\n|---|---|---|---|---|---|"
+    head = (
+        "| learner | training set | groups (mean per fold) | b2ff (C_f) | b2ff-abstain | no-fix |\n" + "|---" * 6 + "|"
+    )
+    per_suite = ", ".join(f"{s} {sum(g.suite == s for g in sel)}" for s in sorted({g.suite for g in sel}))
     lines = [
-        f"{len(sel)} scored contexts ({', '.join(f'{s} {sum(g.suite == s for g in sel)}' for s in sorted({g.suite for g in sel}))}; "
+        f"{len(sel)} scored contexts ({per_suite}; "
         f"K: {sorted({g.draws for g in sel})}), {len(extra)} extra training contexts from the start, "
         f"{args.folds}-fold CV grouped by (suite, task, init state); expected success in %, ± one SE over folds.",
         "",

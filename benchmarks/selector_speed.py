@@ -121,9 +121,11 @@ def main(args: Args) -> None:
     args.out.write_text(json.dumps(res, indent=1) + "\n")
     table = "\n".join(
         [
-            "| suite | rule | selector (kind) | parameters | median ms / trigger | p90 ms | candidates | encode | scoring |",
-            "|---|---|---|---|---|---|---|---|---|",
-            f"| {suite} | {args.rule} | {res['selector']} ({res['kind']}) | {res['parameters']:,} | {res['median_ms']} | {res['p90_ms']} | "
+            "| suite | rule | selector (kind) | parameters | median ms / trigger | p90 ms | candidates | encode "
+            "| scoring |",
+            "|---" * 9 + "|",
+            f"| {suite} | {args.rule} | {res['selector']} ({res['kind']}) | {res['parameters']:,} "
+            f"| {res['median_ms']} | {res['p90_ms']} | "
             + " | ".join(str(parts[k]) for k in ("candidates", "encode", "forward"))
             + " |",
         ]
