@@ -140,6 +140,9 @@ def _row(instance: dict[str, Any], rule: str, seed: int, run: _Run, draw: int = 
     rec = run.wrapper.record
     fail = run.info.get("failure") or {}
     first = rec.recoveries[0] if rec.recoveries else None
+    sel = getattr(run.wrapper.rule, "selector_sha", None)  # the learned rules: which selector chose
+    if sel is not None:
+        extra = {**extra, "selector_sha": sel}
     return {
         "instance": instance["id"],
         "suite": instance["suite"],

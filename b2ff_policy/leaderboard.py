@@ -204,6 +204,7 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     for s in suites:
         _check_fingerprint(done, policy_of, s, labels[s], {i["id"] for i in insts[s]}, path)
     _check_draw_noise(done, noise_label(cfg.eval.draw_sigma, cfg.eval.draw_from), path)
+    _check_selectors(done, rules, policy_of, cfg, suites)
     draws = range(cfg.eval.draws)
     per_draw_contexts = cfg.eval.draw_from == "start"  # each draw moved the failure context: its own sample
     oracle_draws = draws if cfg.oracle_draws else range(1)
@@ -386,6 +387,23 @@ def _check_fingerprint(
             f"{', '.join(sorted(have - {now}))}; now {now}: its code or weights changed): use another --out, "
             "or delete those rows to rerun them"
         )
+
+
+def _check_selectors(
+    done: dict, rules: tuple[str, ...], policy_of: Callable[[str], Any], cfg: LeaderboardConfig, suites: list[str]
+) -> None:
+    """Refuse to resume into rows of a learned rule that another selector chose (its ``selector_sha``)."""
+    from b2ff_policy.selector.rule import find_selector, selector_sha
+
+    for rule in LEARNED:
+        for s in suites if rule in rules else ():
+            have = {r.get("selector_sha") for k, r in done.items() if k[2] == rule and r["suite"] == s} - {None}
+            now = selector_sha(find_selector(policy_of(s), s, cfg.eval.selector, rule)) if have else None
+            if have - {now}:
+                raise ValueError(
+                    f"{cfg.out / 'episodes.jsonl'} holds {rule!r} rows on {s} of another selector "
+                    f"({', '.join(sorted(have - {now}))}; now {now}): use another --out, or delete those rows"
+                )
 
 
 def _check_draw_noise(done: dict, now: str, path: Path) -> None:

@@ -67,6 +67,19 @@ def find_selector(policy: Any, suite: str, path: str | Path | None = None, rule:
     return where
 
 
+def selector_sha(path: str | Path) -> str:
+    """A fingerprint of the selector at ``path`` (its config.json and weights): rows carry it, so a
+    resumed board never mixes rows of two selectors."""
+    import hashlib
+
+    path = Path(path)
+    h = hashlib.sha256()
+    for name in ("config.json", "model.safetensors"):
+        if (path / name).exists():
+            h.update((path / name).read_bytes())
+    return h.hexdigest()[:16]
+
+
 def load_scorer(path: str | Path) -> Any:
     """The selector at ``path`` as a scorer: ``scores(group)`` over C_f, then no-fix (see ``linear.choose``)."""
     from b2ff_policy.selector.evaluate import AppCScorer
@@ -92,12 +105,14 @@ class B2FFSelector:
         self.model: Any = None
         self.suite: str | None = None
         self.note = ""
+        self.selector_sha: str | None = None
 
     def bind(self, *, policy: Any, suite: str | None) -> None:
         if suite is None:
             raise ValueError(f"rule {self.name!r} needs the suite its selector serves")
         path = find_selector(policy, suite, self.path, self.name)
         self.model = load_scorer(path)
+        self.selector_sha = selector_sha(path)
         self.suite = suite
         self.note = str(_meta(path).get("note", ""))
 

@@ -367,25 +367,27 @@ def test_stage1_trains_the_projectors_and_reports_its_accuracies():
 @pytest.mark.slow
 @pytest.mark.ci_slow
 def test_the_shipped_selector_on_a_real_board_and_offline_equals_online(tmp_path):
-    """A real leaderboard with b2ff (shipped selector, found by the policy's fingerprint); with branching
-    off b2ff runs its own episode from reset, and scoring it offline from the oracle's labels gives the
-    same success on every instance."""
+    """A real leaderboard with b2ff and b2ff-abstain (shipped selectors, found by the policy's
+    fingerprint); with branching off each runs its own episode from reset, and scoring it offline from
+    the oracle's labels gives the same success on every instance (an abstention: the no-fix row's)."""
     import json
 
     from b2ff_policy.harness import EvalConfig
     from b2ff_policy.leaderboard import LeaderboardConfig, run_leaderboard
     from b2ff_policy.selector.evaluate import offline_rows
-    from b2ff_policy.selector.rule import SHIPPED
+    from b2ff_policy.selector.rule import SHIPPED, SHIPPED_ABSTAIN
 
-    ev = EvalConfig(rules=("no-fix", "b2ff", "oracle"), branching="off")
+    ev = EvalConfig(rules=("no-fix", "b2ff", "b2ff-abstain", "oracle"), branching="off")
     sm = run_leaderboard(LeaderboardConfig(suites=("Object",), n=3, eval=ev, workers=1, qualitative=0, out=tmp_path))
-    assert sm["missing_rows"] == 0 and "b2ff" in sm["rules"]
+    assert sm["missing_rows"] == 0 and {"b2ff", "b2ff-abstain"} <= set(sm["rules"])
     rows = [json.loads(x) for x in (tmp_path / "episodes.jsonl").read_text().splitlines()]
-    online = {r["instance"]: r for r in rows if r["rule"] == "b2ff"}
-    assert all(not r["branched"] for r in online.values())  # independent episodes
-    offline = {r["instance"]: r for r in offline_rows(SHIPPED, tmp_path)}
-    assert set(offline) == set(online) and len(online) == 3
-    for i, r in online.items():
-        assert offline[i]["success"] == r["success"], i
-        if offline[i]["context"]:
-            assert r["chosen_offset"] == offline[i]["chosen_offset"], i
+    for rule, path in (("b2ff", SHIPPED), ("b2ff-abstain", SHIPPED_ABSTAIN)):
+        online = {r["instance"]: r for r in rows if r["rule"] == rule}
+        assert all(not r["branched"] for r in online.values())  # independent episodes
+        offline = {r["instance"]: r for r in offline_rows(path, tmp_path, rule=rule)}
+        assert set(offline) == set(online) and len(online) == 3
+        for i, r in online.items():
+            assert offline[i]["success"] == r["success"], (rule, i)
+            if offline[i]["context"]:
+                assert r["chosen_offset"] == offline[i]["chosen_offset"], (rule, i)
+                assert bool(r["abstained"]) == offline[i]["abstained"], (rule, i)

@@ -300,3 +300,29 @@ def test_b2ff_abstain_online_equals_offline_and_shares_the_no_fix_branch(tmp_pat
         for r in run_instance(FakeInjectEnv(horizon=100, goal=0.8), DeterministicFake(), fake_instance(0), off)
     }
     assert not plain["b2ff-abstain"]["branched"]
+
+
+def test_rows_carry_the_selector_and_a_resume_with_another_is_refused(tmp_path, monkeypatch):
+    from fake_policies import DeterministicFake, FakeInjectEnv, fake_instance
+
+    from b2ff_policy import leaderboard
+    from b2ff_policy.harness import EvalConfig, run_instance
+    from b2ff_policy.selector import rule as rule_mod
+
+    a, b = _shipped_like(tmp_path, 0.0), _shipped_like(tmp_path, 10.0)
+    rows = run_instance(
+        FakeInjectEnv(horizon=100, goal=0.8),
+        DeterministicFake(),
+        fake_instance(),
+        EvalConfig(rules=("no-fix", "b2ff-abstain"), selector=str(a)),
+    )
+    by = {r["rule"]: r for r in rows}
+    assert by["b2ff-abstain"]["selector_sha"] == rule_mod.selector_sha(a) != rule_mod.selector_sha(b)
+    assert "selector_sha" not in by["no-fix"]
+    done = {("fake", r["instance"], r["rule"], 0, 0): r for r in rows}
+    cfg = leaderboard.LeaderboardConfig(out=tmp_path, eval=EvalConfig(selector=str(a)))
+    monkeypatch.setattr(rule_mod, "selector_mismatch", lambda *a, **k: None)
+    leaderboard._check_selectors(done, ("no-fix", "b2ff-abstain"), lambda s: None, cfg, ["Fake"])  # same: fine
+    other = dataclasses.replace(cfg, eval=EvalConfig(selector=str(b)))
+    with pytest.raises(ValueError, match="of another selector"):
+        leaderboard._check_selectors(done, ("no-fix", "b2ff-abstain"), lambda s: None, other, ["Fake"])
