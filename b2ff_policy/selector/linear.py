@@ -120,6 +120,9 @@ class LinearSelector:
 
     def __init__(self, cfg: LinearConfig, params: dict[str, NDArray[np.float64]], meta: dict[str, Any]) -> None:
         self.cfg, self.params, self.meta = cfg, params, meta
+        # what the rule must encode online: a constant reads C_f's offsets alone; the features read
+        # encode(o_f), encode(C_f) and the oldest observation of H_f (its motion)
+        self.inputs = "offsets" if cfg.kind == "constant" else "oldest"
 
     def _key(self, suite: str) -> str:
         if suite not in self.meta["suites"]:

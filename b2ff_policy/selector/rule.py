@@ -117,7 +117,9 @@ class B2FFSelector:
         self.note = str(_meta(path).get("note", ""))
 
     def group(self, ctx: Any) -> Any:
-        """The recovery context as a label-free ``Group``: encode(o_f), encode(H_f), encode(C_f)."""
+        """The recovery context as a label-free ``Group``: encode(o_f), encode(H_f), encode(C_f), as far
+        as the selector reads them (``inputs``): a constant reads the offsets alone, a linear model o_f,
+        the oldest of H_f and C_f; the App. C model all of them."""
         from b2ff_policy.selector.data import Group
 
         if self.model is None:
@@ -126,18 +128,26 @@ class B2FFSelector:
             )
         if not ctx.candidates:
             raise ValueError(f"empty candidate set at f={ctx.f}")
+        need = getattr(self.model, "inputs", "all")
         enc = ctx.policy.encode
-        hist = [np.asarray(enc(o), np.float32) for o in ctx.history]
-        same = bool(ctx.history) and ctx.history[-1] is ctx.obs  # H_f ends with o_f: encode it once
+        n = len(ctx.candidates)
+        if need == "offsets":
+            obs, hist, cands = np.zeros(1, np.float32), np.zeros((1, 1), np.float32), np.zeros((n, 1), np.float32)
+        else:
+            seen = ctx.history if need == "all" else ctx.history[:1]
+            hist = np.stack([np.asarray(enc(o), np.float32) for o in seen])
+            same = bool(ctx.history) and ctx.history[-1] is ctx.obs and len(seen) == len(ctx.history)
+            obs = hist[-1] if same else np.asarray(enc(ctx.obs), np.float32)  # H_f ends with o_f: encode it once
+            cands = ctx.encodings().astype(np.float32)
         return Group(
             suite=self.suite or "",
             instance="",
             type="",
             bin=0,
-            obs=hist[-1] if same else np.asarray(enc(ctx.obs), np.float32),
-            history=np.stack(hist),
-            candidates=ctx.encodings().astype(np.float32),
-            labels=np.zeros(len(ctx.candidates), bool),
+            obs=obs,
+            history=hist,
+            candidates=cands,
+            labels=np.zeros(n, bool),
             offsets=np.asarray([c.offset for c in ctx.candidates], np.int64),
             no_fix_success=None,
             policy_sha="",

@@ -326,3 +326,11 @@ def test_rows_carry_the_selector_and_a_resume_with_another_is_refused(tmp_path, 
     other = dataclasses.replace(cfg, eval=EvalConfig(selector=str(b)))
     with pytest.raises(ValueError, match="of another selector"):
         leaderboard._check_selectors(done, ("no-fix", "b2ff-abstain"), lambda s: None, other, ["Fake"])
+
+
+def test_a_group_thinned_to_its_first_draws_has_their_rates():
+    out = np.array([[1, 0, 0, 0, 0, 1], [0, 0, 1, 0, 0, 0], [1, 1, 1, 0, 0, 0], [1, 0, 0, 0, 1, 1]], float)
+    g = dataclasses.replace(_group(out[:, :5].mean(0), out[:, 5].mean()), outcomes=out)
+    two = g.with_draws(2)
+    assert two.draws == 2 and two.rates.tolist() == [0.5, 0.0, 0.5, 0.0, 0.0] and two.no_fix_rate == 0.5
+    assert g.with_draws(4) is g and g.with_draws(9) is g
