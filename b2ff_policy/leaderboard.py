@@ -77,6 +77,7 @@ class LeaderboardConfig:
     # with --draws K: run the candidate oracle in every draw (labels and the learnable ceiling over
     # draws: 5 branches a draw); off: the oracle on draw 0 only
     oracle_draws: bool = False
+    # where the rows (episodes.jsonl, resumable), tables, plots and label files go
     out: Path = Path("runs/leaderboard")
 
     def validate(self) -> None:

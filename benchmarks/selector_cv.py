@@ -6,12 +6,14 @@ train groups, the held-out init states' ship-or-fall-back decision), every learn
 
 ``--publish`` appends ``cv.md`` to ``benchmarks/results/selector_cv.md``; ``--ship`` copies the chosen
 selectors to ``b2ff_policy/checkpoints/selectors/reference`` (``b2ff``) and ``reference-abstain``
-(``b2ff-abstain``), where the rules find them.
+(``b2ff-abstain``), where the rules find them. ``--done`` publishes (and ships) a finished
+``select-selector`` out dir instead of running it again.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import shutil
 
 import tyro
@@ -26,12 +28,20 @@ class Args:
     select: SelectConfig = SelectConfig()
     publish: bool = False  # append to benchmarks/results/selector_cv.md
     ship: bool = False  # copy the chosen selectors into b2ff_policy/checkpoints/selectors/
+    done: bool = False  # --select.out is a finished run: publish / ship it without running again
 
 
 def main(args: Args) -> None:
-    summary = select_selector(args.select)
+    if args.done:
+        summary = json.loads((args.select.out / "cv.json").read_text())
+    else:
+        summary = select_selector(args.select)
     text = (args.select.out / "cv.md").read_text().split("\n", 2)[2]  # without its title
-    text += f"\n{summary['seconds']} s on 1 torch thread.\n"
+    c = summary["config"]
+    text += (
+        f"\nLabels {', '.join(c['labels'])}, extra {', '.join(c['extra']) or 'none'}; "
+        f"{summary['seconds']} s on {c['threads']} torch thread(s).\n"
+    )
     if args.ship:
         for mode, dest in (("b2ff", SHIPPED), ("b2ff-abstain", SHIPPED_ABSTAIN)):
             shutil.rmtree(dest, ignore_errors=True)

@@ -31,7 +31,8 @@ LABEL_RULES = ("no-fix", "oracle")
 
 @dataclasses.dataclass(frozen=True)
 class LabelsConfig:
-    """Collect the selector's counterfactual labels (paper App. D.3): no-fix and every candidate per context."""
+    """Collect the selector's counterfactual labels (paper App. D.3): no-fix and every candidate per context
+    (with --draws K, every candidate's outcome in every draw: soft labels)."""
 
     board: Annotated[LeaderboardConfig, tyro.conf.arg(name="")] = LeaderboardConfig(
         split="train",
@@ -39,7 +40,7 @@ class LabelsConfig:
         qualitative=0,
         eval=EvalConfig(rules=LABEL_RULES),
         out=Path("runs/labels/train"),
-        oracle_draws=True,  # with --draws K: every candidate's outcome in every draw (soft labels)
+        oracle_draws=True,
     )
 
 
