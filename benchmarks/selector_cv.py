@@ -40,7 +40,7 @@ def main(args: Args) -> None:
     c = summary["config"]
     text += (
         f"\nLabels {', '.join(c['labels'])}, extra {', '.join(c['extra']) or 'none'}; "
-        f"{summary['seconds']} s on {c['threads']} torch thread(s).\n"
+        f"{summary['seconds']} s on 1 torch thread.\n"
     )
     if args.ship:
         for mode, dest in (("b2ff", SHIPPED), ("b2ff-abstain", SHIPPED_ABSTAIN)):

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from b2ff_policy.runs import single_torch_thread
 from b2ff_policy.selector.data import Group, key_fraction, split_by_init_state
 from b2ff_policy.selector.evaluate import AppCScorer
 from b2ff_policy.selector.linear import LinearConfig, LinearSelector, choose, fit_linear
@@ -79,32 +80,12 @@ class AppCLearner:
             if metrics["val_top1"] > best["score"]:
                 best.update(score=metrics["val_top1"], state=copy.deepcopy(m.state_dict()))
 
-        with _threads(1):
+        with single_torch_thread():
             m, _ = train_seed(cfg, list(fit), list(inner), seed, on_epoch=keep)
             if best["state"] is not None:
                 m.load_state_dict(best["state"])
         m.eval()
         return AppCScorer(m, model.offsets)
-
-    @property
-    def kind(self) -> str:
-        return "appc"
-
-
-class _threads:
-    def __init__(self, n: int) -> None:
-        self.n = n
-
-    def __enter__(self) -> None:
-        import torch
-
-        self.old = torch.get_num_threads()
-        torch.set_num_threads(self.n)
-
-    def __exit__(self, *exc: Any) -> None:
-        import torch
-
-        torch.set_num_threads(self.old)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,10 +94,6 @@ class LinearLearner:
 
     def fit(self, groups: Sequence[Group], seed: int) -> LinearSelector:
         return fit_linear(self.cfg, groups)
-
-    @property
-    def kind(self) -> str:
-        return self.cfg.kind
 
 
 def learners() -> dict[str, Any]:
@@ -186,7 +163,6 @@ class SelectConfig:
     seed: int = 0
     learners: tuple[str, ...] = ()  # empty: every one of ``learners()``
     out: Path = Path("runs/selector_select")
-    threads: int = 1
 
 
 def load_all(paths: Sequence[Path]) -> list[Group]:
@@ -266,7 +242,7 @@ def select_selector(cfg: SelectConfig) -> dict[str, Any]:
     extra_sel = [g for g in extra if g.key not in held_keys]
     names = list(cfg.learners) or list(learners())
     print(f"{len(groups)} groups ({len(sel)} for selection, {len(held)} held out), {len(extra)} extra")
-    with _threads(cfg.threads):
+    with single_torch_thread():  # the float results depend on the thread count
         cv = cross_validate(sel, extra_sel, names, cfg.folds, cfg.seed)
         table = learners()
         decision: dict[str, Any] = {}
