@@ -28,6 +28,7 @@ import numpy as np
 
 from b2ff_policy import stats
 from b2ff_policy.draws import SEED_DRAWS
+from b2ff_policy.provenance import LEADERBOARD_SCHEMA, schema_comment
 from b2ff_policy.rules import is_deployable
 
 TYPES = ("gripper_xy", "object_xy", "object_laydown")
@@ -173,6 +174,7 @@ def report(
     saved = 1 - steps["executed"] / steps["independent"] if steps["independent"] else 0.0
     machines = sorted({json.dumps(r["machine"], sort_keys=True) for r in done.values() if r.get("machine")})
     summary = {
+        "schema": LEADERBOARD_SCHEMA,
         "config": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(cfg).items()},
         "rules": list(rules),
         "table_rules": list(table_rules),
@@ -282,6 +284,7 @@ def write_markdown(out: Path, sm: dict[str, Any]) -> None:
     suites, rules, cells = sm["suites"], sm.get("table_rules", sm["rules"]), sm["cells"]
     k = int(sm.get("draws", 1))
     lines = [
+        schema_comment(LEADERBOARD_SCHEMA),
         f"# B2FF leaderboard — {sm.get('title', '')}",
         "",
         "Success (%) per suite and failure type (Grip. = gripper XY offset, Obj. = object XY shift, Lay. = object",

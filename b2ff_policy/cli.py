@@ -15,9 +15,11 @@ from b2ff_policy.display import ShowBankConfig
 from b2ff_policy.leaderboard import LEADERBOARD_PRESETS, LeaderboardConfig
 from b2ff_policy.reference.dagger import DaggerConfig, TakeoverConfig
 from b2ff_policy.reference.train import TrainConfig
+from b2ff_policy.remote.server import ServeConfig
 from b2ff_policy.selector.cv import SelectConfig
 from b2ff_policy.selector.labels import LabelsConfig
 from b2ff_policy.selector.train import SelectorTrainConfig
+from b2ff_policy.trace import TraceSummaryConfig
 
 COMMANDS: dict[str, Command] = {
     **GYM_COMMANDS,
@@ -29,6 +31,8 @@ COMMANDS: dict[str, Command] = {
     "collect-labels": (LabelsConfig, "b2ff_policy.selector.labels:collect_labels"),
     "train-selector": (SelectorTrainConfig, "b2ff_policy.selector.train:train_selector"),
     "select-selector": (SelectConfig, "b2ff_policy.selector.cv:select_selector"),
+    "serve": (ServeConfig, "b2ff_policy.remote.server:serve"),
+    "trace-summary": (TraceSummaryConfig, "b2ff_policy.trace:trace_summary"),
 }
 PRESETS = {**GYM_PRESETS, "leaderboard": LEADERBOARD_PRESETS}
 

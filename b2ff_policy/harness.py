@@ -31,8 +31,15 @@ import numpy as np
 
 from b2ff_gym.snapshot import find_snapshotable
 from b2ff_policy.draws import DRAW_FROM, ActionNoise, draw_seed
-from b2ff_policy.protocol import ForesightPolicy, Observation, capabilities, check_observations
-from b2ff_policy.recovery import RecoveryConfig, RecoveryWrapper
+from b2ff_policy.protocol import (
+    ForesightPolicy,
+    Observation,
+    capabilities,
+    check_observations,
+    encode_many,
+    is_foresight,
+)
+from b2ff_policy.recovery import RecoveryConfig, RecoveryWrapper, check_actions_only
 from b2ff_policy.rollout import Episode, EpisodeHooks, check_chunk_length, run_episode, start_episode
 from b2ff_policy.rules import NoFix, SelectionRule, make_rule, rule_options
 from b2ff_policy.triggers import make_trigger
@@ -56,6 +63,9 @@ class EvalConfig:
     # where that noise starts: trigger (the controlled trigger's decision point: the failure context is
     # the same in every draw) | start (the first step: each draw is a context of its own)
     draw_from: str = "trigger"
+    # per-decision-point entries on each row ("_trace": chunk index, mode, milestone index, latency, the
+    # policy's chunk), for ``--trace``; not JSON-stored in the row
+    trace: bool = False
 
     def rule_names(self) -> tuple[str, ...]:
         from b2ff_policy.rules import RULES
@@ -143,6 +153,8 @@ def _row(instance: dict[str, Any], rule: str, seed: int, run: _Run, draw: int = 
     sel = getattr(run.wrapper.rule, "selector_sha", None)  # the learned rules: which selector chose
     if sel is not None:
         extra = {**extra, "selector_sha": sel}
+    if rec.trace is not None:
+        extra = {**extra, "_trace": rec.trace}
     return {
         "instance": instance["id"],
         "suite": instance["suite"],
@@ -166,6 +178,8 @@ def _row(instance: dict[str, Any], rule: str, seed: int, run: _Run, draw: int = 
         "bank_seconds": round(rec.bank_seconds, 4),
         "select_seconds": round(first["select_seconds"], 5) if first else None,
         "seconds": round(run.seconds, 3),
+        # of which inside the policy's calls (a remote policy: the round trips too); the rest is simulation
+        "policy_seconds": round(rec.policy_seconds, 4),
         "error": run.error,
         **extra,
     }
@@ -253,6 +267,8 @@ def run_instance(
     bound = {"policy": policy, "suite": instance.get("suite")}
     # unknown names fail before any episode
     rules = {r: make_rule(r, **bound, **rule_options(r, selector=config.selector)) for r in config.rule_names()}
+    if not is_foresight(policy):
+        check_actions_only(policy, list(rules))
     check_chunk_length(env, policy)
     check_observations(policy, env)
     branched, _ = branching_mode(policy, env, config.branching)
@@ -286,7 +302,7 @@ def _unbranched(
     env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, rule: str, bound: dict, draw: _Draw
 ) -> dict:
     made = make_rule(rule, **bound, **rule_options(rule, selector=config.selector))
-    w = RecoveryWrapper(policy, made, make_trigger(config.trigger, **bound), config.recovery)
+    w = RecoveryWrapper(policy, made, make_trigger(config.trigger, **bound), config.recovery, trace=config.trace)
     return {**run_recovery_episode(env, w, instance, seed=config.seed, draw=draw), "rule": rule}
 
 
@@ -330,7 +346,7 @@ class _Prefix:
 
 def _prefix(env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, bound: dict, d: _Draw) -> _Prefix:
     t0 = time.perf_counter()
-    w0 = RecoveryWrapper(policy, NoFix(), make_trigger(config.trigger, **bound), config.recovery)
+    w0 = RecoveryWrapper(policy, NoFix(), make_trigger(config.trigger, **bound), config.recovery, trace=config.trace)
     obs, info = reset_episode(env, w0, instance, config.seed, d.policy_seed)
     pre = run_episode(env, w0, obs, info, hooks=_PauseAtTrigger(w0), noise=d.noise)
     snap = find_snapshotable(env).snapshot() if pre.paused else None
@@ -376,6 +392,7 @@ def _draw_rows(
         if ep.cut:  # the same episode as the cached branch
             hit = cache[hook.key]  # type: ignore[index]
             w.record.modes = list(hit.wrapper.record.modes)
+            w.record.trace = None if hit.wrapper.record.trace is None else list(hit.wrapper.record.trace)
             return dataclasses.replace(hit, wrapper=w, new_sim_steps=0, seconds=time.perf_counter() - t1), True
         held = _held_candidate(w)  # first chunk invalid: selected all the same
         key = hook.key if not hook.first else (None if held is None else (d.j, held))
@@ -394,6 +411,9 @@ def _draw_rows(
         if len(rows) == 1:  # the prefix's steps and time are counted once, on the first row
             rows[-1]["new_sim_steps"] += prefix
             rows[-1]["seconds"] = round(rows[-1]["seconds"] + (pre.seconds if fresh else 0.0), 3)
+            rows[-1]["policy_seconds"] = round(
+                rows[-1]["policy_seconds"] + (pre.w0.record.policy_seconds if fresh else 0.0), 4
+            )
     return rows
 
 
@@ -433,7 +453,7 @@ def oracle_context(ctx: Any, labels: list[bool], steps: list[int]) -> dict[str, 
         "candidate_indices": np.asarray([c.index for c in ctx.candidates], np.int64),
         "candidate_encodings": ctx.encodings(),
         "obs_encoding": np.asarray(pol.encode(ctx.obs), np.float32),
-        "history_encodings": np.stack([np.asarray(pol.encode(o), np.float32) for o in ctx.history]),
+        "history_encodings": encode_many(pol, list(ctx.history)),
     }
     payloads = [c.milestone.payload for c in ctx.candidates]
     if isinstance(payloads[0], dict):  # a dict payload: one array per field (candidate_payloads/<field>)

@@ -23,6 +23,8 @@ candidate oracle in every draw; ``collect-labels`` does it), the learnable ceili
 Writes into ``--out`` (default ``runs/leaderboard``):
 
     episodes.jsonl                 one line per (instance, rule, draw): resumable, a killed run loses nothing
+    trace.jsonl                    with --trace: one line per decision point of every row (b2ff trace-summary)
+    provenance.json                each session that wrote rows: versions, machine, policy, instances, command
     leaderboard.md / .csv / .json  the table (json: also config, timings, shared-prefix savings)
     success_by_type.png            success by failure type per rule, oracle dashed
     oracle_<suite>_<split>.hdf5    the oracle's per-candidate labels + contexts (selector supervision)
@@ -44,12 +46,14 @@ import numpy as np
 import tyro
 
 from b2ff_gym.jobs import BACKENDS, load_done, run_jobs
+from b2ff_policy import provenance
 from b2ff_policy.board import TYPES, report, shas, write_markdown
 from b2ff_policy.draws import SEED_DRAWS, noise_label
 from b2ff_policy.harness import EvalConfig
 from b2ff_policy.policies import PolicySpec, make_policy, resolve_factory
 from b2ff_policy.rules import is_deployable
 from b2ff_policy.runs import machine, one_torch_thread, row_key
+from b2ff_policy.trace import TRACE_FILE, write_trace
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,8 +81,11 @@ class LeaderboardConfig:
     # with --draws K: run the candidate oracle in every draw (labels and the learnable ceiling over
     # draws: 5 branches a draw); off: the oracle on draw 0 only
     oracle_draws: bool = False
-    # where the rows (episodes.jsonl, resumable), tables, plots and label files go
+    # where the rows (episodes.jsonl, resumable), provenance.json, tables, plots and label files go
     out: Path = Path("runs/leaderboard")
+    # resume into rows made with other physics (MuJoCo, robosuite, LIBERO, NumPy, Torch, CPU) or another
+    # policy; provenance.json records every session and which fields mix
+    allow_mixed: bool = False
 
     def validate(self) -> None:
         if self.backend not in BACKENDS:
@@ -144,7 +151,7 @@ def _worker(job: _Job) -> list[dict]:
     from b2ff_gym.env import B2FFLiberoEnv
     from b2ff_policy.harness import branching_mode, run_instance
     from b2ff_policy.policies import fingerprint
-    from b2ff_policy.protocol import capabilities
+    from b2ff_policy.protocol import TransportError, capabilities, env_kwargs
 
     one_torch_thread()
     where = machine()
@@ -154,13 +161,17 @@ def _worker(job: _Job) -> list[dict]:
     fp = fingerprint(policy)
     caps = capabilities(policy)
     noise = noise_label(job.config.draw_sigma, job.config.draw_from) if caps.deterministic else SEED_DRAWS
-    env = B2FFLiberoEnv(job.suite, inject=True, obs_mode=caps.obs_mode, action_chunk=policy.chunk_length)
+    env = B2FFLiberoEnv(job.suite, inject=True, **env_kwargs(policy))
     _, how = branching_mode(policy, env, job.config.branching)
     rows: list[dict] = []
     try:
         for inst, rules, draws in job.items:
             cfg = dataclasses.replace(job.config, rules=rules)
-            for r in run_instance(env, policy, inst, cfg, want_context=job.want_context, draws=draws):
+            try:
+                got = run_instance(env, policy, inst, cfg, want_context=job.want_context, draws=draws)
+            except TransportError as err:  # not a result: marked, left out of the board, rerun on resume
+                got = transport_rows(inst, rules, draws, cfg.seed, str(err))
+            for r in got:
                 extra = {"draw_noise": noise} if r["draw"] > 0 else {}  # draw 0 has none
                 rows.append(
                     {"policy": label, **r, "policy_sha": fp["sha"], "policy_fingerprint": fp, "branching": how}
@@ -170,6 +181,25 @@ def _worker(job: _Job) -> list[dict]:
     finally:
         env.close()
     return rows
+
+
+def transport_rows(
+    inst: dict[str, Any], rules: tuple[str, ...], draws: tuple[int, ...], seed: int, why: str
+) -> list[dict[str, Any]]:
+    """The rows of an instance whose remote policy could not be reached or timed out: marked with
+    ``transport_error`` (the reason), so the board leaves them out and a resume reruns them."""
+    base = {k: inst[k] for k in ("suite", "task_id")} | {"type": inst["failure"]["type"], "bin": inst["failure"]["bin"]}
+    return [
+        {"instance": inst["id"], **base, "rule": r, "seed": seed, "draw": j, "success": False, "error": why}
+        | {"transport_error": why}
+        for j in draws
+        for r in rules
+    ]
+
+
+def finished(done: dict[tuple, dict]) -> dict[tuple, dict]:
+    """The rows that are results: a row that met a transport failure (``transport_error``) is not one."""
+    return {k: r for k, r in done.items() if not r.get("transport_error")}
 
 
 def _oracle_path(cfg: LeaderboardConfig, suite: str) -> Path:
@@ -200,7 +230,7 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     offline = [r for r in rules if not is_deployable(r)]  # the oracle: its labels are stored as HDF5
     cfg.out.mkdir(parents=True, exist_ok=True)
     path = cfg.out / "episodes.jsonl"
-    done = load_done(path, row_key)
+    done = finished(load_done(path, row_key))
     # rows are keyed by the policy's label; the fingerprint in them says which version ran them
     for s in suites:
         _check_fingerprint(done, policy_of, s, labels[s], {i["id"] for i in insts[s]}, path)
@@ -243,9 +273,14 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
             for k in range(0, len(items), per_job)
         ]
     total = len({(j.suite, inst["id"]) for j in jobs for inst, _, _ in j.items})
+    prov = _open_provenance(cfg, suites, rules, policy_of, done, will_write=bool(jobs))
+    if prov["mixed"]:
+        notes = [*notes, f"rows from sessions that differ in {', '.join(prov['mixed'])} (provenance.json)"]
     meta_by_id = {i["id"]: i for s in suites for i in insts[s]}
 
     def store(rows: list[dict]) -> list[dict]:
+        if cfg.eval.trace:
+            write_trace(cfg.out / TRACE_FILE, rows)
         new = {row_key(x): x for x in rows}
         written: set[tuple] = set()
         for r in rows:
@@ -300,21 +335,39 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
         return rows
 
     t0 = time.perf_counter()
-    run_jobs(
-        path,
-        _worker,
-        jobs,
-        total,
-        workers=cfg.workers,
-        desc="leaderboard instances",
-        key=row_key,
-        done=done,
-        backend=cfg.backend,
-        on_rows=store,
-        progress=lambda rows: len({r["instance"] for r in rows}),
-        unit="inst",
-    )
+    before = len(done)
+    try:
+        run_jobs(
+            path,
+            _worker,
+            jobs,
+            total,
+            workers=cfg.workers,
+            desc="leaderboard instances",
+            key=row_key,
+            done=done,
+            backend=cfg.backend,
+            on_rows=store,
+            progress=lambda rows: len({r["instance"] for r in rows}),
+            unit="inst",
+        )
+    finally:  # a killed run still says how many rows this session wrote
+        if prov["opened"]:
+            provenance.finish(
+                cfg.out, prov["doc"], rows=len(done) - before, policies=_row_fingerprints(done, labels, insts)
+            )
     wall = time.perf_counter() - t0
+    lost = sorted({r["instance"] for r in done.values() if r.get("transport_error")})
+    if lost:
+        why = next(r["transport_error"] for r in done.values() if r.get("transport_error"))
+        notes = [
+            *notes,
+            f"{len(lost)} instance(s) met a transport failure and are left out of this board (not counted as "
+            f"failures): {', '.join(lost[:5])}{' ...' if len(lost) > 5 else ''} ({why}); rerun the same command "
+            "to finish them",
+        ]
+        print(f"warning: {notes[-1]}")
+    done = finished(done)
     summary = report(cfg, suites, labels, insts, rules, done, wall_seconds=wall, ran_instances=total, notes=notes)
     if cfg.qualitative > 0:
         from b2ff_policy.qualitative import write_qualitative
@@ -335,9 +388,18 @@ def _with_selector(
     """The ``b2ff`` rules need a selector trained for this policy on every suite: checked here, before any
     episode. Asked for by name, a missing one is an error; in the default rule set it is left out with a
     note (a third-party policy still gets its board)."""
+    from b2ff_policy.protocol import is_foresight
+    from b2ff_policy.recovery import check_actions_only, needs_foresight
     from b2ff_policy.selector.rule import find_selector
 
     notes: list[str] = []
+    if not is_foresight(policy_of(suites[0])):  # actions-only: no bank, so no-fix (and what needs no foresight)
+        if cfg.eval.rules:
+            check_actions_only(policy_of(suites[0]), list(rules))
+        keep = tuple(r for r in rules if not needs_foresight(r))
+        note = f"{cfg.policy} is an actions-only policy (no bank): it runs {', '.join(keep)} only"
+        print(note)
+        return keep, [note]
     for rule in LEARNED:
         if rule not in rules:
             continue
@@ -366,6 +428,63 @@ def default_suites(spec: PolicySpec) -> list[str]:
     if spec.target == "reference" and "checkpoint" not in dict(spec.kwargs):
         return [s for s in SUITES if (CHECKPOINTS / s / "config.json").exists()]
     return list(SUITES)
+
+
+def _open_provenance(
+    cfg: LeaderboardConfig,
+    suites: list[str],
+    rules: tuple[str, ...],
+    policy_of: Callable[[str], Any],
+    done: dict,
+    *,
+    will_write: bool,
+) -> dict[str, Any]:
+    """Check this session against ``provenance.json`` and add it there, before any row is written.
+
+    A session that writes no rows (a finished board reported again) is neither checked nor recorded,
+    except that a directory without the file gets one. A suite's policy is made here (to fingerprint it)
+    only where an earlier session of the same spec recorded one; the rest come from the rows."""
+    from b2ff_policy.policies import fingerprint
+    from b2ff_policy.selector.rule import find_selector, selector_sha
+
+    old = provenance.read(cfg.out)
+    if old is not None and not will_write:
+        return {"doc": old, "mixed": old.get("mixed", []), "opened": False}
+    runs = (old or {}).get("runs", [])
+    known = {s for r in runs if r.get("policy") == cfg.policy for s in r.get("policies", {})}
+    # a learned rule's policy was made by _with_selector already: its selector costs a hash
+    selectors = {
+        rule: {s: selector_sha(find_selector(policy_of(s), s, cfg.eval.selector, rule)) for s in suites}
+        for rule in LEARNED
+        if rule in rules
+    }
+    now = provenance.provenance(
+        cfg, suites, policies={s: fingerprint(policy_of(s)) for s in suites if s in known}, selectors=selectors
+    )
+    doc = provenance.check_resume(old, now, cfg.allow_mixed, where=cfg.out / provenance.FILE)
+    if old is None and done:
+        doc["untracked_rows"] = len(done)  # rows written before this directory had a provenance.json
+    provenance.write(cfg.out, doc)
+    return {"doc": doc, "mixed": doc["mixed"], "opened": True}
+
+
+def _row_fingerprints(done: dict, labels: dict[str, str], insts: dict[str, list[dict]]) -> dict[str, dict]:
+    """Per suite, the policy fingerprint its rows carry (the workers made the policy; one version per
+    suite, as ``_check_fingerprint`` holds)."""
+    out = {}
+    for s, lab in labels.items():
+        ids = {i["id"] for i in insts[s]}
+        fp = next(
+            (
+                r["policy_fingerprint"]
+                for k, r in done.items()
+                if k[0] == lab and k[1] in ids and "policy_fingerprint" in r
+            ),
+            None,
+        )
+        if fp is not None:
+            out[s] = fp
+    return out
 
 
 def _check_fingerprint(

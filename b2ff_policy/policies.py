@@ -34,7 +34,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from b2ff_policy.protocol import Fingerprinted, ForesightPolicy
+from b2ff_policy.protocol import ActionPolicy, Fingerprinted, ForesightPolicy
 from b2ff_policy.registry import unknown_name_error
 
 ENTRY_POINT_GROUP = "b2ff.policies"
@@ -42,7 +42,13 @@ DEFAULT_POLICY = "reference"
 
 
 # name -> factory, or its "module:factory" (imported when used: the reference policy imports this module)
-POLICIES: dict[str, Any] = {"reference": "b2ff_policy.reference.factory:make_reference"}
+POLICIES: dict[str, Any] = {
+    "reference": "b2ff_policy.reference.factory:make_reference",
+    # a foresight policy behind `b2ff serve` (or any server speaking its protocol): remote,uri=ws://host:8000
+    "remote": "b2ff_policy.remote.client:make_remote",
+    # any openpi policy server, actions only (no-fix on the -Inject- envs): openpi,uri=ws://host:8000
+    "openpi": "b2ff_policy.remote.openpi:make_openpi",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,7 +125,8 @@ def resolve_factory(target: str) -> Any:
 
 def make_policy(spec: str | PolicySpec = DEFAULT_POLICY, suite: str = "Goal", **kwargs: Any) -> ForesightPolicy:
     """The policy of ``spec`` for ``suite`` (``make_policy("reference", "Goal", checkpoint=...)``);
-    ``kwargs`` add to (and override) the spec's keywords."""
+    ``kwargs`` add to (and override) the spec's keywords. A factory may return an actions-only policy
+    (``protocol.ActionPolicy``) that says so with ``actions_only = True``: it runs ``no-fix`` only."""
     from b2ff_gym.suites import get_suite
 
     spec = spec if isinstance(spec, PolicySpec) else PolicySpec.parse(spec)
@@ -133,12 +140,15 @@ def make_policy(spec: str | PolicySpec = DEFAULT_POLICY, suite: str = "Goal", **
     except ValueError:  # no signature to inspect (a builtin): let the call say
         pass
     policy = factory(suite=suite, **kw)
+    if getattr(policy, "actions_only", False) and isinstance(policy, ActionPolicy):
+        return policy  # type: ignore[return-value]
     if not isinstance(policy, ForesightPolicy):
         from b2ff_policy.checker import missing_members
 
         raise TypeError(
             f"policy {spec.target!r} returned a {type(policy).__name__}, which lacks ForesightPolicy members: "
             + ", ".join(missing_members(policy))
+            + " (an actions-only policy declares actions_only = True: it runs no-fix only)"
         )
     return policy
 

@@ -127,6 +127,24 @@ class Policy(Protocol):
 
 
 @runtime_checkable
+class ActionPolicy(Protocol):
+    """An *actions-only* policy (a plain VLA, e.g. one behind an openpi server): ``predict`` gives a chunk
+    and no usable milestone (``None``). It runs the ``-Inject-`` benchmark under ``no-fix`` (and the other
+    rules that need no foresight, ``needs_foresight = False``) with no familiar-future bank."""
+
+    chunk_length: int
+
+    def reset(self, instruction: str, *, seed: int | None = None, task: TaskInfo | None = None) -> None: ...
+
+    def predict(self, obs: Observation) -> tuple[Milestone | None, ActionChunk]: ...
+
+
+class TransportError(RuntimeError):
+    """A remote policy could not be reached, or did not answer in time: not a policy failure. The episode
+    that met it is not a result: its rows are marked ``transport_error`` and rerun on resume."""
+
+
+@runtime_checkable
 class ForesightPolicy(Protocol):
     """A frozen foresight-driven policy with the two inference modes of paper Eq. (1).
 
@@ -183,7 +201,8 @@ class Deterministic(Protocol):
 class DeclaresObservations(Protocol):
     """``obs_mode``: the env observation mode the policy reads (``state``, ``rgb`` or ``rgb+state``);
     undeclared: ``state``. Image modes render a frame at each decision point only. Optionally
-    ``obs_keys``: the observation keys it reads, checked against the env's observation space."""
+    ``obs_keys``: the observation keys it reads, checked against the env's observation space, and
+    ``camera_size``: the side in pixels of the frames it wants (the env renders them so)."""
 
     obs_mode: str
 
@@ -216,6 +235,27 @@ class JittersMilestones(Protocol):
     ) -> Milestone: ...
 
 
+@runtime_checkable
+class EncodesMany(Protocol):
+    """``encode_many(xs) -> (N, D)``: ``encode`` of several observations or milestones in one call (a remote
+    policy: one round trip for a candidate set), bitwise the rows of per-item ``encode`` calls."""
+
+    def encode_many(self, xs: list[Any]) -> NDArray[np.float32]: ...
+
+
+def encode_many(policy: Any, xs: list[Any]) -> NDArray[np.float32]:
+    """(N, D) features of ``xs``: one ``encode_many`` call where the policy has it, else ``encode`` per item."""
+    if isinstance(policy, EncodesMany):
+        return np.asarray(policy.encode_many(list(xs)), np.float32)
+    return np.stack([np.asarray(policy.encode(x), np.float32) for x in xs])
+
+
+def is_foresight(policy: Any) -> bool:
+    """Whether ``policy`` has the whole foresight protocol and does not declare ``actions_only`` (else it runs
+    as an ``ActionPolicy``: no bank)."""
+    return isinstance(policy, ForesightPolicy) and not getattr(policy, "actions_only", False)
+
+
 @dataclasses.dataclass(frozen=True)
 class Capabilities:
     """What the harness may rely on for one policy, checked once at the start of a run."""
@@ -224,6 +264,8 @@ class Capabilities:
     obs_mode: str
     renders_milestones: bool
     accepts_task: bool
+    foresight: bool = True  # the whole ForesightPolicy protocol (False: actions-only, no bank)
+    camera_size: int | None = None  # the camera frames' side in px the policy wants (None: the env's default)
 
     @property
     def needs_images(self) -> bool:
@@ -239,12 +281,26 @@ def capabilities(policy: Any) -> Capabilities:
     mode = getattr(policy, "obs_mode", "state")
     if mode not in OBS_MODES:
         raise ValueError(f"{type(policy).__name__}.obs_mode {mode!r} is not one of {', '.join(OBS_MODES)}")
+    size = getattr(policy, "camera_size", None)
+    if size is not None and (not isinstance(size, (int, np.integer)) or size < 8):
+        raise ValueError(f"{type(policy).__name__}.camera_size must be an int >= 8 (pixels), got {size!r}")
     return Capabilities(
         deterministic=bool(det),
         obs_mode=mode,
         renders_milestones=isinstance(policy, RendersMilestones),
         accepts_task=accepts_task(policy),
+        foresight=is_foresight(policy),
+        camera_size=None if size is None else int(size),
     )
+
+
+def env_kwargs(policy: Any) -> dict[str, Any]:
+    """What a B2FF env is made with to run ``policy``: its observation mode, chunk length and camera size."""
+    caps = capabilities(policy)
+    kw: dict[str, Any] = {"obs_mode": caps.obs_mode, "action_chunk": policy.chunk_length}
+    if caps.camera_size is not None and caps.needs_images:
+        kw |= {"camera_height": caps.camera_size, "camera_width": caps.camera_size}
+    return kw
 
 
 def check_observations(policy: Any, env: Any) -> None:

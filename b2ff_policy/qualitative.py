@@ -142,7 +142,7 @@ def write_qualitative(
 
     from b2ff_gym.env import B2FFLiberoEnv
     from b2ff_policy.policies import make_policy
-    from b2ff_policy.protocol import capabilities
+    from b2ff_policy.protocol import env_kwargs
     from b2ff_policy.recovery import RecoveryWrapper
     from b2ff_policy.rules import make_rule, rule_options
     from b2ff_policy.triggers import make_trigger
@@ -158,13 +158,9 @@ def write_qualitative(
         shown = [r for r in ("no-fix", best) if r is not None and r in rules]
         if not shown:
             continue
-        env = B2FFLiberoEnv(
-            s,
-            inject=True,
-            obs_mode=capabilities(policy).obs_mode,
-            decision_chunk=policy.chunk_length,
-            render_mode="rgb_array",
-        )
+        kw = env_kwargs(policy)  # obs mode and camera size; this env steps per action (decision_chunk)
+        kw = {k: v for k, v in kw.items() if k != "action_chunk"}
+        env = B2FFLiberoEnv(s, inject=True, decision_chunk=policy.chunk_length, render_mode="rgb_array", **kw)
         try:
             for inst in _pick_instances(insts[s], oracle_rows, cfg.qualitative):
                 entry: dict[str, Any] = {

@@ -24,7 +24,15 @@ from typing import Any
 import numpy as np
 
 from b2ff_policy.bank import BankConfig, FamiliarFutureBank
-from b2ff_policy.protocol import ActionChunk, ForesightPolicy, Observation, TaskInfo, reset_policy
+from b2ff_policy.protocol import (
+    ActionChunk,
+    ActionPolicy,
+    ForesightPolicy,
+    Observation,
+    TaskInfo,
+    is_foresight,
+    reset_policy,
+)
 from b2ff_policy.rules import RecoveryContext, Selection, SelectionRule
 from b2ff_policy.triggers import Trigger
 
@@ -54,6 +62,9 @@ class EpisodeRecord:
     modes: list[str] = dataclasses.field(default_factory=list)  # per chunk: "joint" | "action-only"
     recoveries: list[dict[str, Any]] = dataclasses.field(default_factory=list)  # one per window
     bank_seconds: float = 0.0
+    policy_seconds: float = 0.0  # time inside the policy's calls (bank, selection, chunks): the rest is simulation
+    # with tracing on (``RecoveryWrapper(trace=True)``): one entry per decision point (``--trace``)
+    trace: list[dict[str, Any]] | None = None
 
     @property
     def f(self) -> int | None:
@@ -68,13 +79,23 @@ class RecoveryWrapper:
     """Wrap a frozen ``ForesightPolicy`` with a selection rule and a trigger (Algorithm 1)."""
 
     def __init__(
-        self, policy: ForesightPolicy, rule: SelectionRule, trigger: Trigger, config: RecoveryConfig | None = None
+        self,
+        policy: ForesightPolicy | ActionPolicy,
+        rule: SelectionRule,
+        trigger: Trigger,
+        config: RecoveryConfig | None = None,
+        *,
+        trace: bool = False,
     ) -> None:
-        self.policy, self.rule, self.trigger = policy, rule, trigger
+        self.policy, self.rule, self.trigger, self.tracing = policy, rule, trigger, trace
         self.config = config or RecoveryConfig()
         self.config.validate()
+        # an actions-only policy (no act / imagine / encode) has no bank: only rules that need no foresight
+        self.foresight = is_foresight(policy)
+        if not self.foresight:
+            check_actions_only(policy, [rule.name])
         self.chunk_length = policy.chunk_length
-        self.record = EpisodeRecord()
+        self.record = EpisodeRecord(trace=[] if trace else None)
         self._reset_state(seed=None)
 
     def _reset_state(self, seed: int | None) -> None:
@@ -94,17 +115,33 @@ class RecoveryWrapper:
         ``seed`` seeds the policy; ``rule_seed`` the rules' rng (``random``, ``jittered-nominal``), by
         default ``seed``. The harness gives each instance its own (``harness.rule_seed``), the same for
         every rule of that instance (paired design)."""
+        t0 = time.perf_counter()
         reset_policy(self.policy, instruction, seed=seed, task=task)
         self.trigger.reset()
         self._reset_state(seed if rule_seed is None else rule_seed)
-        self.record = EpisodeRecord(instruction=instruction)
+        self.record = EpisodeRecord(
+            instruction=instruction, policy_seconds=time.perf_counter() - t0, trace=[] if self.tracing else None
+        )
 
     def step(self, obs: Observation, info: dict[str, Any] | None = None) -> ActionChunk:
         """The action chunk for this decision point (``info``: the env's last info, for the trigger)."""
+        t_call = time.perf_counter()
+        self._milestone_index: int | None = None
+        try:
+            a = self._step(obs, info)
+        finally:
+            dt = time.perf_counter() - t_call
+            self.record.policy_seconds += dt
+        if self.record.trace is not None:  # the policy's chunk (before any draw's action noise)
+            entry = {"t": self.t, "mode": self.record.modes[-1], "milestone": self._milestone_index}
+            self.record.trace.append(entry | {"seconds": round(dt, 6), "action": np.asarray(a).tolist()})
+        return a
+
+    def _step(self, obs: Observation, info: dict[str, Any] | None) -> ActionChunk:
         cfg, info = self.config, info or {}
-        if self.t == 0:  # BuildBank from the clean o_0, before the first action
+        if self.t == 0 and self.foresight:  # BuildBank from the clean o_0, before the first action
             t0 = time.perf_counter()
-            self.record.bank = FamiliarFutureBank.build(self.policy, obs, cfg.bank.size)
+            self.record.bank = FamiliarFutureBank.build(self.policy, obs, cfg.bank.size)  # type: ignore[arg-type]
             self.record.bank_seconds = time.perf_counter() - t0
         self.t += 1
         self.history = (self.history + [obs])[-cfg.history :]
@@ -116,7 +153,8 @@ class RecoveryWrapper:
             assert self.selection is not None and self.ctx is not None
             k = cfg.window - self.r
             v = self.rule.chunk_milestone(self.selection, k, obs, self.ctx)
-            a = self.policy.act(obs, v)
+            a = self.policy.act(obs, v)  # type: ignore[union-attr]
+            self._milestone_index = v.index
             self.r -= 1
             self.record.modes.append("action-only")
         else:
@@ -137,12 +175,14 @@ class RecoveryWrapper:
         with ``rule``: shared-prefix branching. The policy and trigger objects are shared, so forking is
         exact only for policies whose calls do not change their state (``deterministic``)."""
         w = RecoveryWrapper.__new__(RecoveryWrapper)
-        w.policy, w.rule, w.trigger, w.config, w.chunk_length = (
+        w.policy, w.rule, w.trigger, w.config, w.chunk_length, w.foresight, w.tracing = (
             self.policy,
             rule,
             self.trigger,
             self.config,
             self.chunk_length,
+            self.foresight,
+            self.tracing,
         )
         w.t, w.r, w.fired = self.t, self.r, self.fired
         w.selection, w.ctx = copy.copy(self.selection), copy.copy(self.ctx)
@@ -155,15 +195,19 @@ class RecoveryWrapper:
             bank = copy.copy(rec.bank)
             bank.milestones = list(rec.bank.milestones)
         w.record = EpisodeRecord(
-            rec.instruction, bank, list(rec.modes), copy.deepcopy(rec.recoveries), rec.bank_seconds
+            rec.instruction,
+            bank,
+            list(rec.modes),
+            copy.deepcopy(rec.recoveries),
+            rec.bank_seconds,
+            trace=None if rec.trace is None else list(rec.trace),
         )
         return w
 
     def _enter_recovery(self, f: int, obs: Observation) -> None:
         bank = self.record.bank
-        assert bank is not None
         t0 = time.perf_counter()
-        cands = bank.candidates(f, self.config.bank.offsets) if self.rule.uses_bank else []
+        cands = bank.candidates(f, self.config.bank.offsets) if self.rule.uses_bank and bank is not None else []
         ctx = RecoveryContext(self.policy, f, obs, list(self.history), cands, self.rng)
         sel = self.rule.select(ctx)
         self.fired = True
@@ -184,3 +228,26 @@ class RecoveryWrapper:
         if sel.milestone is None:  # no-fix: stay nominal
             return
         self.selection, self.ctx, self.r = sel, ctx, self.config.window
+
+
+def needs_foresight(rule: Any) -> bool:
+    """Whether a rule (object or registered name) needs the foresight protocol (a bank, ``act``, ``encode``);
+    undeclared: it does. ``no-fix`` does not: any actions-only policy runs it."""
+    if isinstance(rule, str):
+        from b2ff_policy.rules import make_rule
+
+        rule = make_rule(rule)
+    return bool(getattr(rule, "needs_foresight", True))
+
+
+def check_actions_only(policy: Any, rules: list[str]) -> None:
+    """One clear error when an actions-only ``policy`` is asked for rules that need a bank."""
+    from b2ff_policy.rules import RULES
+
+    bad = [r for r in rules if needs_foresight(r)]
+    if bad:
+        can = [r for r in RULES if not needs_foresight(r)]
+        raise ValueError(
+            f"{type(policy).__name__} is an actions-only policy (no act / imagine / milestone_from_obs / encode, "
+            f"so no familiar-future bank): it cannot run {', '.join(bad)}; it can run {', '.join(can)}"
+        )

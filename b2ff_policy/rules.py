@@ -24,6 +24,7 @@ __all__ = ["RecoveryContext", "Selection", "SelectionRule"]  # the rule protocol
 class _Rule:
     name = ""
     uses_bank = True
+    needs_foresight = True  # needs act / imagine / encode (False: an actions-only policy runs it)
     needs_snapshot = False  # True: evaluated offline by the harness from the env's snapshot (not deployable)
     # chunk_milestone returns v* unchanged for all W chunks: two such rules choosing the same candidate
     # produce the same episode (the harness reuses the candidate's branch, as the oracle runs it)
@@ -51,7 +52,7 @@ def _by_offset(ctx: RecoveryContext, want: int) -> Selection:
 class NoFix(_Rule):
     """UD-VLA baseline: nominal execution, no explicit recovery."""
 
-    name, uses_bank = "no-fix", False
+    name, uses_bank, needs_foresight = "no-fix", False, False
 
     def select(self, ctx: RecoveryContext) -> Selection:
         return Selection(None)

@@ -22,19 +22,24 @@ def row_key(r: dict[str, Any]) -> tuple:
     return (r["policy"], r["instance"], r["rule"], r["seed"], int(r.get("draw", 0)))
 
 
+def set_torch_threads(n: int) -> int | None:
+    """``n`` intra-op torch threads (where torch is installed); returns the count before, or None."""
+    try:
+        import torch
+    except ImportError:
+        return None
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    return before
+
+
 def one_torch_thread() -> int | None:
     """One intra-op torch thread (where torch is installed); returns the count before, or None.
 
     Workers share the cores, and the thread count changes a network's float results in their last bits
     (the reduction order), which can change an episode: every run that must reproduce a row (workers,
     the qualitative replays) runs with one thread."""
-    try:
-        import torch
-    except ImportError:
-        return None
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    return before
+    return set_torch_threads(1)
 
 
 @contextlib.contextmanager
@@ -66,3 +71,25 @@ def machine() -> dict[str, str]:
     except (ImportError, AttributeError):
         simd = "unknown (no torch)"
     return {"cpu": cpu, "simd": simd}
+
+
+def outcome(row: dict[str, Any], ignore: tuple[str, ...] = ("policy",)) -> dict[str, Any]:
+    """A row without its timings (``*seconds``) and ``ignore``d keys (by default the policy's label: the same
+    model served remotely has another spec): what must repeat when only the transport changes."""
+    return {k: v for k, v in row.items() if not k.endswith("seconds") and k not in ignore}
+
+
+def row_differences(a: dict[tuple, dict], b: dict[tuple, dict]) -> list[str]:
+    """Where two boards' rows (by (instance, rule, seed, draw)) differ in their ``outcome``: one line each."""
+
+    def by_key(rows: dict[tuple, dict]) -> dict[tuple, dict]:
+        return {k[1:]: outcome(r) for k, r in rows.items()}
+
+    x, y = by_key(a), by_key(b)
+    out = [f"{k}: only in the first" for k in x.keys() - y.keys()]
+    out += [f"{k}: only in the second" for k in y.keys() - x.keys()]
+    for k in sorted(x.keys() & y.keys(), key=str):
+        diff = sorted(f for f in x[k].keys() | y[k].keys() if x[k].get(f) != y[k].get(f))
+        if diff:
+            out.append(f"{k}: {', '.join(diff)}")
+    return out

@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from b2ff_policy.bank import Candidate
-from b2ff_policy.protocol import ForesightPolicy, Milestone, Observation
+from b2ff_policy.protocol import ForesightPolicy, Milestone, Observation, encode_many
 
 
 @dataclasses.dataclass
@@ -27,7 +27,7 @@ class RecoveryContext:
 
     def encodings(self) -> NDArray[np.float32]:
         """(|C_f|, D) frozen features of the candidates (App. C.1)."""
-        return np.stack([self.policy.encode(c.milestone) for c in self.candidates])
+        return encode_many(self.policy, [c.milestone for c in self.candidates])
 
 
 @dataclasses.dataclass

@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 from b2ff_policy.board import shown
+from b2ff_policy.provenance import without_schema_comment
 
 
 def _label_mix(out: Path, suites: list[str], split: str) -> list[str]:
@@ -68,7 +69,8 @@ def main() -> None:
         f"Shared-prefix branching executed {st['executed']:,} sim steps for episodes that would take "
         f"{st['independent']:,} run independently ({100 * st['saved_fraction']:.1f}% saved).",
     ]
-    md = (args.out / "leaderboard.md").read_text().replace("\n## ", "\n#### ").replace("\n# ", "\n### ").lstrip("# ")
+    md = without_schema_comment((args.out / "leaderboard.md").read_text())
+    md = md.replace("\n## ", "\n#### ").replace("\n# ", "\n### ").lstrip("# ")
     stamp = datetime.datetime.now().strftime("%Y-%m-%d %H:%M")
     text = (
         f"\n## {stamp}: `{args.out}`, published at git {commit}\n\n"

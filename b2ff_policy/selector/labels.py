@@ -11,7 +11,8 @@ pool and episode loop:
 
 Writes ``<out>/oracle_<suite>_<split>.hdf5`` (``b2ff_policy.oracle_data``: one group per context,
 attrs with instance id, failure type and bin, policy fingerprint, ``no_fix_success``),
-``<out>/episodes.jsonl`` and ``<out>/labels.md`` / ``labels.json`` (contexts and label mix per suite).
+``<out>/episodes.jsonl``, ``<out>/provenance.json`` (``b2ff_policy.provenance``) and ``<out>/labels.md`` /
+``labels.json`` (contexts and label mix per suite).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import tyro
 
 from b2ff_policy.harness import EvalConfig
 from b2ff_policy.leaderboard import LeaderboardConfig
+from b2ff_policy.provenance import LABELS_SCHEMA, schema_comment
 
 LABEL_RULES = ("no-fix", "oracle")
 
@@ -55,7 +57,12 @@ def collect_labels(cfg: LabelsConfig) -> dict[str, Any]:
     if missing:
         raise ValueError(f"labels need the rules {', '.join(LABEL_RULES)}; --rules lacks {', '.join(missing)}")
     summary = run_leaderboard(board)
-    report: dict[str, Any] = {"split": board.split, "policies": summary["policies"], "suites": {}}
+    report: dict[str, Any] = {
+        "schema": LABELS_SCHEMA,
+        "split": board.split,
+        "policies": summary["policies"],
+        "suites": {},
+    }
     for s in summary["suites"]:
         path = board.out / f"oracle_{s}_{board.split}.hdf5"
         samples = load_oracle_dataset(path) if path.exists() else []
@@ -84,6 +91,7 @@ def collect_labels(cfg: LabelsConfig) -> dict[str, Any]:
 
 def _markdown(report: dict[str, Any]) -> str:
     lines = [
+        schema_comment(LABELS_SCHEMA),
         f"# Counterfactual recovery labels — `{report['split']}` split",
         "",
         "| suite | instances | contexts (trigger fired) | all-fail | all-success | mixed | no-fix success | |C_f| |",

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from b2ff_policy.protocol import encode_many
 from b2ff_policy.selection import Selection
 
 # the shipped selectors of the reference policy (one for the four suites), per rule
@@ -135,7 +136,7 @@ class B2FFSelector:
             obs, hist, cands = np.zeros(1, np.float32), np.zeros((1, 1), np.float32), np.zeros((n, 1), np.float32)
         else:
             seen = ctx.history if need == "all" else ctx.history[:1]
-            hist = np.stack([np.asarray(enc(o), np.float32) for o in seen])
+            hist = encode_many(ctx.policy, list(seen))  # one round trip for a remote policy
             same = bool(ctx.history) and ctx.history[-1] is ctx.obs and len(seen) == len(ctx.history)
             obs = hist[-1] if same else np.asarray(enc(ctx.obs), np.float32)  # H_f ends with o_f: encode it once
             cands = ctx.encodings().astype(np.float32)
