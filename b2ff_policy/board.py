@@ -111,6 +111,7 @@ def report(
     ceilings: dict[str, dict[str, Any]] = {}  # suite -> {"C_f": ..., "C_f+no-fix": ...}
     missing = 0
     steps = {"executed": 0, "independent": 0}
+    spent = {"seconds": 0.0, "policy_seconds": 0.0}  # rows' time, and of it the policy's calls
     uninjected: dict[str, list[str]] = {}
     branching: dict[str, list[str]] = {}
     for s in suites:
@@ -126,6 +127,8 @@ def report(
         branching[s] = sorted({x.get("branching") or "" for x in rows.values() if x is not None} - {""})
         for (_, r, _), x in rows.items():  # the steps a run executed count whether or not the instance is rated
             if x is not None and r != ORACLE_NO_FIX:
+                spent["seconds"] += float(x.get("seconds") or 0.0)
+                spent["policy_seconds"] += float(x.get("policy_seconds") or 0.0)
                 steps["executed"] += int(x.get("new_sim_steps", x["sim_steps"]))
                 steps["independent"] += (
                     # a rule run offline (the oracle) ran every candidate
@@ -196,6 +199,8 @@ def report(
         "ceilings": ceilings,
         "sim_steps": {**steps, "saved_fraction": saved},
         "wall_seconds": round(wall_seconds, 1),
+        # of the rows' time, inside the policy's calls (remote: round trips included); the rest is simulation
+        "time": {k: round(v, 1) for k, v in spent.items()},
         "ran_instances": ran_instances,
         "notes": list(notes or []),
     }
@@ -351,6 +356,12 @@ def write_markdown(out: Path, sm: dict[str, Any]) -> None:
         f"{st['independent']:,} run independently ({100 * st['saved_fraction']:.1f}% saved). "
         f"Wall time of this run: {sm['wall_seconds']} s for {sm['ran_instances']} instances not already done.",
     ]
+    tm = sm.get("time") or {}
+    if tm.get("seconds"):
+        lines[-1] += (
+            f" The rows' episodes took {tm['seconds']:,.0f} s, {tm['policy_seconds']:,.0f} s of it "
+            f"({100 * tm['policy_seconds'] / tm['seconds']:.0f}%) in policy calls and the rest in simulation."
+        )
     if sm["missing_rows"]:
         lines.append(f"\n**{sm['missing_rows']} (instance, rule) results are missing** (a failed or interrupted run).")
     if sm.get("qualitative"):

@@ -63,8 +63,8 @@ class EvalConfig:
     # where that noise starts: trigger (the controlled trigger's decision point: the failure context is
     # the same in every draw) | start (the first step: each draw is a context of its own)
     draw_from: str = "trigger"
-    # per-decision-point entries on each row ("_trace": chunk index, mode, milestone index, latency, the
-    # policy's chunk), for ``--trace``; not JSON-stored in the row
+    # write trace.jsonl: one line per decision point of every row (chunk index, mode, milestone index,
+    # latency, the policy's chunk); `b2ff trace-summary` reads it (rows carry it as "_trace", not stored)
     trace: bool = False
 
     def rule_names(self) -> tuple[str, ...]:

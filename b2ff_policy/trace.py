@@ -62,7 +62,7 @@ def read_trace(path: Path) -> dict[tuple, list[dict[str, Any]]]:
 class TraceSummaryConfig:
     """Summarise a ``--trace`` file: per rule, chunks per episode, modes, milestones held, call latency."""
 
-    path: Path = Path("runs/leaderboard/trace.jsonl")
+    path: Path = Path("runs/leaderboard/trace.jsonl")  # a run's trace.jsonl (b2ff leaderboard --trace)
     out: Path | None = None  # also write the markdown here (default: print only)
 
 
