@@ -4,10 +4,10 @@ in-process call per ``predict`` for the reference policy).
 
     python benchmarks/remote_latency.py --suite Object [--publish]
 
-The server runs in this process's thread with one torch thread (as ``b2ff serve --threads 1``), the
-client is the ``remote`` policy spec's ``RemotePolicy``; observations come from a real env reset (no
-renderer). A UD-VLA-sized milestone (~700 int16 image tokens plus a 1024-d latent) is sized on the
-wire too. Writes ``runs/bench/remote_latency.json``; ``--publish`` appends a table to
+The server is ``b2ff serve --threads 1`` in its own process (``--server thread``: in this process, where
+client and server share the GIL), the client the ``remote`` policy spec's ``RemotePolicy``; observations
+come from a real env reset (no renderer). A UD-VLA-sized milestone (~700 int16 image tokens plus a
+1024-d latent) is sized on the wire too. Writes ``runs/bench/remote_latency.json``; ``--publish`` appends a table to
 ``benchmarks/results/remote_latency.md``.
 """
 
@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -32,6 +33,45 @@ class Args:
     repeats: int = 300  # timed calls per method
     out: Path = Path("runs/bench/remote_latency.json")
     publish: bool = False  # append a table to benchmarks/results/remote_latency.md
+    # process: `b2ff serve` in its own process (as deployed: no GIL shared with the client);
+    # thread: the server in this process (client and server then share the GIL)
+    server: str = "process"
+
+
+class _Served:
+    """``b2ff serve --port 0`` in a subprocess; ``uri`` from its banner line."""
+
+    def __init__(self, args: Args) -> None:
+        import re
+        import subprocess
+
+        cmd = [sys.executable, "-m", "b2ff_policy.cli", "serve", "--policy", args.policy, "--suites", args.suite]
+        self.proc = subprocess.Popen(
+            [*cmd, "--port", "0", "--threads", "1"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        for _ in range(500):
+            line = self.proc.stdout.readline()
+            if m := re.search(r"on (ws://\S+)", line):
+                self.uri = m.group(1)
+                return
+        self.proc.kill()
+        raise RuntimeError("b2ff serve printed no banner")
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(timeout=30)
+
+
+class _InThread:
+    def __init__(self, args: Args, suite: str, policy: object) -> None:
+        from b2ff_policy.remote.server import PolicyServer, ServeConfig
+
+        cfg = ServeConfig(policy=args.policy, suites=(args.suite,), port=0)
+        self.srv = PolicyServer(cfg, policies={suite: policy}).start()
+        self.uri = self.srv.uri
+
+    def stop(self) -> None:
+        self.srv.stop()
 
 
 def _times(fn, repeats: int) -> list[float]:
@@ -55,7 +95,6 @@ def main(args: Args) -> None:
     from b2ff_policy.protocol import Milestone, TaskInfo, capabilities, reset_policy
     from b2ff_policy.remote import wire
     from b2ff_policy.remote.client import make_remote
-    from b2ff_policy.remote.server import PolicyServer, ServeConfig
     from b2ff_policy.runs import set_torch_threads
 
     set_torch_threads(1)
@@ -66,9 +105,7 @@ def main(args: Args) -> None:
     obs, info = env.reset(seed=0, options={"init_state_id": 0})
     env.close()
     task = TaskInfo.from_info(info, suite=env.suite.name)
-    srv = PolicyServer(
-        ServeConfig(policy=args.policy, suites=(args.suite,), port=0), policies={env.suite.name: local}
-    ).start()
+    srv = _Served(args) if args.server == "process" else _InThread(args, env.suite.name, local)
     try:
         remote = make_remote(env.suite.name, srv.uri)
         for p in (local, remote):
@@ -87,16 +124,23 @@ def main(args: Args) -> None:
         rows = {}
         for name, fn in calls.items():
             # interleave the two so that machine noise hits both alike
-            a, b = [], []
+            a, b, server = [], [], []
+
+            def timed_remote(fn=fn, server=server) -> None:
+                fn(remote)
+                server.append(remote.conn.server_ms)
+
             for _ in range(3):
                 a += _times(lambda fn=fn: fn(local), args.repeats // 3)
-                b += _times(lambda fn=fn: fn(remote), args.repeats // 3)
+                b += _times(timed_remote, args.repeats // 3)
             sent0, got0 = remote.conn.bytes_sent, remote.conn.bytes_received
             fn(remote)
             rows[name] = {
                 "in_process": _stats(a),
                 "remote": _stats(b),
                 "overhead_ms": round(statistics.median(b) - statistics.median(a), 4),
+                # the served policy's own time per call (its server_timing): the rest is transport
+                "server_ms": round(statistics.median(server), 4),
                 "request_bytes": remote.conn.bytes_sent - sent0,
                 "response_bytes": remote.conn.bytes_received - got0,
             }
@@ -111,6 +155,7 @@ def main(args: Args) -> None:
     )
     res = {
         "policy": args.policy,
+        "server": args.server,
         "suite": env.suite.name,
         "policy_sha": fingerprint(local)["sha"],
         "calls": rows,
@@ -127,19 +172,21 @@ def main(args: Args) -> None:
 
 def _markdown(res: dict) -> str:
     lines = [
-        f"- `{res['policy']}` on {res['suite']} (fingerprint `{res['policy_sha']}`), server and client in one "
-        "process on loopback, 1 torch thread; a milestone is "
+        f"- `{res['policy']}` on {res['suite']} (fingerprint `{res['policy_sha']}`), server "
+        f"{'in its own process (`b2ff serve`)' if res['server'] == 'process' else 'in the client process'} on "
+        "loopback, 1 torch thread each; a milestone is "
         f"{res['milestone_wire_bytes']} bytes on the wire ({res['milestone_payload_bytes']} of payload), "
         f"an observation {res['obs_wire_bytes']} bytes; a UD-VLA-sized milestone (700 int16 tokens + 1024-d "
         f"latent) {res['udvla_milestone_wire_bytes']} bytes ({res['udvla_milestone_payload_bytes']} of payload)",
         "",
-        "| call | in-process median ms | remote median ms | remote p90 ms | overhead ms | request B | response B |",
-        "|---|---|---|---|---|---|---|",
+        "| call | in-process median ms | remote median ms | remote p90 ms | overhead ms | served policy call ms "
+        "| request B | response B |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for k, r in res["calls"].items():
         lines.append(
             f"| {k} | {r['in_process']['median_ms']} | {r['remote']['median_ms']} | {r['remote']['p90_ms']} | "
-            f"{r['overhead_ms']} | {r['request_bytes']} | {r['response_bytes']} |"
+            f"{r['overhead_ms']} | {r['server_ms']} | {r['request_bytes']} | {r['response_bytes']} |"
         )
     return "\n".join(lines)
 

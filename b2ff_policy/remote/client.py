@@ -68,6 +68,7 @@ class Connection:
         self.ws: Any = None
         self.metadata: dict[str, Any] = {}
         self.bytes_sent = self.bytes_received = self.calls = 0
+        self.server_ms: float | None = None  # the server's time in the last call (its "server_timing")
         self.connect()
 
     def connect(self) -> dict[str, Any]:
@@ -143,6 +144,8 @@ class Connection:
         out = wire.unpackb(answer)
         if not isinstance(out, dict):
             raise RemoteError(f"{self.uri} answered {what} with a {type(out).__name__}, not a map")
+        timing = out.get("server_timing")
+        self.server_ms = float(timing.get("infer_ms", 0.0)) if isinstance(timing, dict) else None
         return out
 
     def close(self) -> None:

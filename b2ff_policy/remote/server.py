@@ -203,10 +203,9 @@ class _Session:
             )
         pol = self._copy("infer", suite)
         obs = wire.obs_from_wire({k: v for k, v in req.items() if k not in ("prompt", "suite")})
-        t0 = time.perf_counter()
         reset_policy(pol, prompt, seed=None, task=TaskInfo(suite=suite, task_id=None, instruction=prompt))
         _, a = pol.predict(obs)
-        return {"actions": np.asarray(a), "server_timing": {"infer_ms": 1000 * (time.perf_counter() - t0)}}
+        return {"actions": np.asarray(a)}
 
 
 def _milestone(req: dict[str, Any]) -> Any:
@@ -258,6 +257,11 @@ class PolicyServer:
     def _handle(self, connection: Any) -> None:
         from websockets.exceptions import ConnectionClosed
 
+        from b2ff_policy.runs import set_torch_threads
+
+        # a thread's OpenMP team size is its own: set it in every connection's thread, or torch runs this
+        # connection's calls on every core (other floats than the workers', and spinning threads)
+        set_torch_threads(self.cfg.threads)
         self.connections += 1
         session = _Session(self.policies, self.meta["infer_suite"])
         try:
@@ -270,7 +274,10 @@ class PolicyServer:
                 try:
                     req = wire.unpackb(message)
                     mode = req.get("mode", "infer") if isinstance(req, dict) else "?"
-                    out = wire.packb(session.handle(req))
+                    t0 = time.perf_counter()
+                    answer = session.handle(req)
+                    answer["server_timing"] = {"infer_ms": 1000 * (time.perf_counter() - t0)}  # openpi's key
+                    out = wire.packb(answer)
                 except wire.WireError as err:
                     connection.send(f"error: {err}")
                     continue
