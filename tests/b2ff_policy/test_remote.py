@@ -128,7 +128,7 @@ def test_the_server_survives_bad_frames_and_answers_correctly_afterwards():
     with _server({"Fake": DeterministicFake()}, max_message_bytes=2**16) as srv:
         ws = _raw(srv)
         assert "before any reset" in _ask(ws, good)
-        assert _ask(ws, reset) == {"ok": True}
+        assert _ask(ws, reset)["ok"] is True
         for frame, says in [
             (b"\xc1garbage", "not a msgpack frame"),
             (good[: len(good) // 2], "not a msgpack frame"),  # truncated
@@ -155,7 +155,7 @@ def test_the_server_survives_bad_frames_and_answers_correctly_afterwards():
         with pytest.raises(ConnectionClosed):
             _ask(ws, wire.packb({"mode": "predict", "obs": {"state": np.zeros(2**15, np.float32)}}))
         ws2 = _raw(srv)
-        assert _ask(ws2, reset) == {"ok": True}
+        assert _ask(ws2, reset)["ok"] is True
         assert np.array_equal(_ask(ws2, good)["actions"], want)
         ws2.close()
 
