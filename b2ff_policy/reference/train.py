@@ -40,6 +40,9 @@ class TrainConfig:
     lr: float = 1e-3  # AdamW peak learning rate (cosine decay to 0)
     weight_decay: float = 1e-4
     hindsight_k: int = 1  # action-head goals x_{t+kL}, k uniform in 1..K (1: the next chunk only)
+    # action-head goals perturbed by N(0, (goal_noise * sd)^2) per feature (sd: the features' spread), so
+    # the head learns to steer toward goals it did not come from (a held milestone from an off-trajectory state)
+    goal_noise: float = 0.0
     action_features: str = "both"  # both | absolute | relative: what the action head reads (features.py)
     shift_xy: float = 0.0  # translation augmentation (m): scene moved by U(+-shift_xy) in x, y per sample
     hidden: int = 256  # MLP width
@@ -60,6 +63,8 @@ class TrainConfig:
             raise ValueError(f"action_features {self.action_features!r} is not one of {', '.join(ACTION_FEATURES)}")
         if self.hindsight_k < 1:
             raise ValueError(f"hindsight_k must be >= 1, not {self.hindsight_k}")
+        if not self.goal_noise >= 0:
+            raise ValueError(f"goal_noise must be >= 0, not {self.goal_noise}")
         if self.extra_share is not None and not (0.0 <= self.extra_share <= 1.0 and self.extra_demos):
             raise ValueError(f"extra_share must be in [0, 1] and needs extra_demos, not {self.extra_share}")
         if self.members < 1:
@@ -219,6 +224,8 @@ def _fit(
             k: torch.from_numpy(v)
             for k, v in data.sample(rng, cfg.batch, cfg.chunk_length, cfg.hindsight_k, cfg.shift_xy, xy_masks).items()
         }
+        if cfg.goal_noise > 0:  # torch's generator (seeded above): the rng's batches stay those of goal_noise=0
+            b["goal"] = b["goal"] + torch.randn(b["goal"].shape) * (cfg.goal_noise * net.sd)
         pred_next = net.future(b["x"], b["task"])
         l_fut = (((pred_next - b["next"]) / net.dsd) ** 2).mean()
         l_act = ((net.actions(b["x"], b["goal"], b["task"]) - b["actions"]) ** 2).mean()

@@ -93,6 +93,26 @@ def test_debug_preset_trains_saves_and_loads_exactly(tmp_path):
     assert (out / "model.safetensors").read_bytes() == (out2 / "model.safetensors").read_bytes()
 
 
+def test_goal_noise_trains_on_perturbed_goals_and_zero_is_the_plain_recipe(tmp_path):
+    from safetensors.torch import load_file
+
+    _fake_suite_file(tmp_path / "Object.hdf5")
+    plain = train_policy(TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "plain"))
+    zero = train_policy(
+        TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "zero", goal_noise=0.0)
+    )
+    noisy = train_policy(
+        TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "noisy", goal_noise=0.5)
+    )
+    assert (plain / "model.safetensors").read_bytes() == (zero / "model.safetensors").read_bytes()
+    wp, wn = load_file(str(plain / "model.safetensors")), load_file(str(noisy / "model.safetensors"))
+    changed = {n for n in wp if not np.array_equal(wp[n].numpy(), wn[n].numpy())}
+    assert "action.0.weight" in changed  # the action head reads the goal (the task embedding is shared)
+    assert json.loads((noisy / "config.json").read_text())["train"]["goal_noise"] == 0.5
+    with pytest.raises(ValueError, match="goal_noise"):
+        TrainConfig(goal_noise=-1.0).resolved()
+
+
 def test_ensemble_members_average_and_member_zero_is_the_single_checkpoint(tmp_path):
     import torch
     from safetensors.torch import load_file
