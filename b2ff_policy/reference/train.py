@@ -43,6 +43,9 @@ class TrainConfig:
     # action-head goals perturbed by N(0, (goal_noise * sd)^2) per feature (sd: the features' spread), so
     # the head learns to steer toward goals it did not come from (a held milestone from an off-trajectory state)
     goal_noise: float = 0.0
+    # fine-tune: start every member from this checkpoint's weights (same suite, architecture and member
+    # count; its normalisation kept) instead of from scratch; use a lower --lr
+    init: Path | None = None
     action_features: str = "both"  # both | absolute | relative: what the action head reads (features.py)
     shift_xy: float = 0.0  # translation augmentation (m): scene moved by U(+-shift_xy) in x, y per sample
     hidden: int = 256  # MLP width
@@ -119,6 +122,7 @@ def train_policy(cfg: TrainConfig) -> Path:
     from b2ff_gym.suites import get_suite
     from b2ff_policy.reference.data import concat_demos, load_suite_demos
     from b2ff_policy.reference.model import EnsembleNet, ModelConfig
+    from b2ff_policy.reference.policy import checkpoint_fingerprint
 
     cfg = cfg.resolved()
     assert cfg.out is not None
@@ -146,10 +150,11 @@ def train_policy(cfg: TrainConfig) -> Path:
     xy_masks = np.stack([world_xy_masks(spec, counts[t][0]) for t in range(len(instructions))])
     t0 = time.perf_counter()
     norm = _normalisation(data, cfg.chunk_length)
+    starts = _init_states(cfg.init, name, mcfg) if cfg.init is not None else [None] * cfg.members
     nets, member_losses = [], []
     for k in range(cfg.members):
         desc = f"train {name}" + (f" [{k + 1}/{cfg.members}]" if cfg.members > 1 else "")
-        net, losses = _fit(mcfg, data, norm, cfg, cfg.seed + k, xy_masks, desc)
+        net, losses = _fit(mcfg, data, norm, cfg, cfg.seed + k, xy_masks, desc, init=starts[k])
         nets.append(net)
         member_losses.append(losses)
     if cfg.members == 1:
@@ -176,6 +181,7 @@ def train_policy(cfg: TrainConfig) -> Path:
             "placements": data.placements,
             "sources": [demo_source(d / f"{name}.hdf5") for d in (cfg.demos, *cfg.extra_demos)],
         },
+        **({"init_fingerprint": checkpoint_fingerprint(cfg.init)} if cfg.init is not None else {}),
         "final_losses": losses,  # the members' mean
         **({"member_final_losses": member_losses} if cfg.members > 1 else {}),
         "train_seconds": round(time.perf_counter() - t0, 1),
@@ -183,6 +189,27 @@ def train_policy(cfg: TrainConfig) -> Path:
     (cfg.out / "config.json").write_text(json.dumps(meta, indent=1) + "\n")
     print(f"{cfg.out}: {data.n_demos} demos, {cfg.steps} steps in {meta['train_seconds']} s, losses {losses}")
     return cfg.out
+
+
+def _init_states(path: Path, suite: str, mcfg: Any) -> list[dict[str, Any]]:
+    """Each member's weights in the checkpoint at ``path``, checked to fit ``mcfg`` (a clear error if not)."""
+    from safetensors.torch import load_file
+
+    meta = json.loads((Path(path) / "config.json").read_text())
+    if meta.get("suite") != suite:
+        raise ValueError(f"--init {path} is a {meta.get('suite')} checkpoint, not {suite}")
+    have, want = dict(meta["model"]), dataclasses.asdict(mcfg)
+    diff = sorted(k for k in want if k != "dropout" and have.get(k) != want[k])
+    if diff:
+        said = ", ".join(f"{k}: {have.get(k)} there, {want[k]} here" for k in diff)
+        raise ValueError(f"--init {path} has another architecture ({said})")
+    state = load_file(str(Path(path) / "model.safetensors"))
+    if mcfg.members == 1:
+        return [state]
+    return [
+        {n[len(f"members.{k}.") :]: v for n, v in state.items() if n.startswith(f"members.{k}.")}
+        for k in range(mcfg.members)
+    ]
 
 
 def _normalisation(data: Any, chunk_length: int) -> dict[str, Any]:
@@ -202,9 +229,17 @@ def _normalisation(data: Any, chunk_length: int) -> dict[str, Any]:
 
 
 def _fit(
-    mcfg: Any, data: Any, norm: dict[str, Any], cfg: TrainConfig, seed: int, xy_masks: Any, desc: str
+    mcfg: Any,
+    data: Any,
+    norm: dict[str, Any],
+    cfg: TrainConfig,
+    seed: int,
+    xy_masks: Any,
+    desc: str,
+    init: dict[str, Any] | None = None,
 ) -> tuple[Any, dict]:
-    """Train one ForesightNet on ``data`` (normalisation ``norm``) from ``seed``. Returns (net, final losses)."""
+    """Train one ForesightNet on ``data`` (normalisation ``norm``) from ``seed``, or from the weights
+    ``init`` (fine-tuning: their normalisation kept). Returns (net, final losses)."""
     import torch
     from tqdm import tqdm
 
@@ -213,8 +248,11 @@ def _fit(
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     net = ForesightNet(mcfg)
-    for k, v in norm.items():
-        getattr(net, k).copy_(v)
+    if init is not None:
+        net.load_state_dict(init)
+    else:
+        for k, v in norm.items():
+            getattr(net, k).copy_(v)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + np.cos(np.pi * min(s, cfg.steps) / cfg.steps)))
     bar = tqdm(range(cfg.steps), desc=desc, unit="step", disable=cfg.steps < 50)

@@ -113,6 +113,25 @@ def test_goal_noise_trains_on_perturbed_goals_and_zero_is_the_plain_recipe(tmp_p
         TrainConfig(goal_noise=-1.0).resolved()
 
 
+def test_init_fine_tunes_from_a_checkpoint_and_refuses_another_architecture(tmp_path):
+    from safetensors.torch import load_file
+
+    _fake_suite_file(tmp_path / "Object.hdf5")
+    base = train_policy(TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "base", members=2))
+    tuned = train_policy(
+        TrainConfig(
+            suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "tuned", members=2, init=base, lr=1e-9
+        )
+    )
+    wb, wt = load_file(str(base / "model.safetensors")), load_file(str(tuned / "model.safetensors"))
+    assert wb.keys() == wt.keys()
+    assert all(np.allclose(wb[n].numpy(), wt[n].numpy(), atol=1e-6) for n in wb)  # lr ~ 0: the start is kept
+    meta = json.loads((tuned / "config.json").read_text())
+    assert meta["init_fingerprint"] and meta["train"]["init"] == str(base)
+    with pytest.raises(ValueError, match="another architecture.*members"):
+        train_policy(TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "x", init=base))
+
+
 def test_ensemble_members_average_and_member_zero_is_the_single_checkpoint(tmp_path):
     import torch
     from safetensors.torch import load_file
