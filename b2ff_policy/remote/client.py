@@ -17,7 +17,6 @@ failure: the run stops as it would in-process).
 
 from __future__ import annotations
 
-import os
 import time
 from typing import Any
 
@@ -25,6 +24,7 @@ import numpy as np
 
 from b2ff_policy.protocol import ActionChunk, Milestone, Observation, TaskInfo, TransportError
 from b2ff_policy.remote import wire
+from b2ff_policy.remote.wire import api_key_from
 
 
 class CallTimedOut(TransportError):
@@ -33,16 +33,6 @@ class CallTimedOut(TransportError):
 
 class RemoteError(RuntimeError):
     """The server answered with an error frame (the served policy raised, or the request was refused)."""
-
-
-def api_key_from(env_var: str | None) -> str | None:
-    """The API key from the environment variable ``env_var`` (never from the command line)."""
-    if env_var is None:
-        return None
-    key = os.environ.get(env_var)
-    if not key:
-        raise ValueError(f"api_key_env={env_var}: that environment variable is not set or empty")
-    return key
 
 
 class Connection:

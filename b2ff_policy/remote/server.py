@@ -23,7 +23,6 @@ import dataclasses
 import hmac
 import http
 import logging
-import os
 import threading
 import time
 from typing import Any
@@ -55,12 +54,7 @@ class ServeConfig:
     infer_suite: str | None = None
 
     def api_key(self) -> str | None:
-        if self.api_key_env is None:
-            return None
-        key = os.environ.get(self.api_key_env)
-        if not key:
-            raise ValueError(f"--api-key-env {self.api_key_env}: that environment variable is not set or empty")
-        return key
+        return wire.api_key_from(self.api_key_env, "--api-key-env")
 
 
 def describe(policy: Any) -> dict[str, Any]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from typing import Any
 
 import msgpack
@@ -24,6 +25,16 @@ MODES = ("reset", "predict", "act", "imagine", "milestone_from_obs", "encode", "
 MAX_MESSAGE_BYTES = 16 * 2**20  # default frame limit both ways (a 224 px rgb+wrist observation is ~0.3 MiB)
 MAX_BATCH = 256  # items of one batched ``encode``
 _KINDS = "biuf"  # numeric dtypes a request may carry (bool, int, uint, float); no objects, no void
+
+
+def api_key_from(env_var: str | None, flag: str = "api_key_env") -> str | None:
+    """The API key held by the environment variable ``env_var`` (never the command line); None without one."""
+    if env_var is None:
+        return None
+    key = os.environ.get(env_var)
+    if not key:
+        raise ValueError(f"{flag} {env_var}: that environment variable is not set or empty")
+    return key
 
 
 class WireError(ValueError):
