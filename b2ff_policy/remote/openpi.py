@@ -28,8 +28,8 @@ from typing import Any
 import numpy as np
 
 from b2ff_policy.protocol import ActionChunk, Observation, TaskInfo
-from b2ff_policy.remote.client import Connection, RemoteError, api_key_from
-from b2ff_policy.remote.wire import MAX_MESSAGE_BYTES
+from b2ff_policy.remote.client import Connection, RemoteError
+from b2ff_policy.remote.wire import MAX_MESSAGE_BYTES, api_key_from
 
 IMAGE_SIZE = 224  # openpi's LIBERO example: resize_with_pad(img, 224, 224)
 CAMERA_SIZE = 256  # and the size it renders LIBERO's cameras at
