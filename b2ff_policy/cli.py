@@ -13,6 +13,7 @@ from b2ff_gym.cli import PRESETS as GYM_PRESETS
 from b2ff_gym.cli import Command, run_cli
 from b2ff_policy.display import ShowBankConfig
 from b2ff_policy.leaderboard import LEADERBOARD_PRESETS, LeaderboardConfig
+from b2ff_policy.online.collect import CalibrateTriggerConfig
 from b2ff_policy.reference.dagger import DaggerConfig, TakeoverConfig
 from b2ff_policy.reference.train import TrainConfig
 from b2ff_policy.remote.server import ServeConfig
@@ -31,6 +32,7 @@ COMMANDS: dict[str, Command] = {
     "collect-labels": (LabelsConfig, "b2ff_policy.selector.labels:collect_labels"),
     "train-selector": (SelectorTrainConfig, "b2ff_policy.selector.train:train_selector"),
     "select-selector": (SelectConfig, "b2ff_policy.selector.cv:select_selector"),
+    "calibrate-trigger": (CalibrateTriggerConfig, "b2ff_policy.online.collect:calibrate_trigger"),
     "serve": (ServeConfig, "b2ff_policy.remote.server:serve"),
     "trace-summary": (TraceSummaryConfig, "b2ff_policy.trace:trace_summary"),
 }

@@ -42,7 +42,7 @@ from b2ff_policy.protocol import (
 from b2ff_policy.recovery import RecoveryConfig, RecoveryWrapper, check_actions_only
 from b2ff_policy.rollout import Episode, EpisodeHooks, check_chunk_length, run_episode, start_episode
 from b2ff_policy.rules import NoFix, SelectionRule, make_rule, rule_options
-from b2ff_policy.triggers import make_trigger
+from b2ff_policy.triggers import ReportsValues, Trigger, make_trigger, trigger_options
 
 BRANCHING = ("auto", "on", "off")
 
@@ -53,6 +53,10 @@ class EvalConfig:
 
     rules: tuple[str, ...] = ()  # registered rule names (rules.RULES); empty: every one, the oracle last
     trigger: str = "controlled"  # registered trigger name (triggers.TRIGGERS)
+    # the online trigger's calibration dir (b2ff calibrate-trigger; default: the shipped one, if it was
+    # calibrated for this policy) and, if given, the metrics it ORs instead of the suite's enabled set
+    trigger_calibration: str | None = None
+    trigger_metrics: tuple[str, ...] = ()
     recovery: RecoveryConfig = RecoveryConfig()  # M, Delta, W, history (paper Sec. 4.1)
     seed: int = 0  # the policy's seed and, with the instance id, the rules' rng (rule_seed)
     branching: str = "auto"  # shared-prefix branching: auto (on for a deterministic policy) | on | off
@@ -84,8 +88,17 @@ class EvalConfig:
             raise ValueError(f"draw_from {self.draw_from!r} is not one of {', '.join(DRAW_FROM)}")
         for r in self.rule_names():
             make_rule(r)
-        make_trigger(self.trigger)
+        make_trigger(self.trigger, **self.trigger_options())
         self.recovery.validate()
+
+    def trigger_options(self) -> dict[str, Any]:
+        """What the configured trigger takes of the trigger options (the online one: calibration, metrics)."""
+        return trigger_options(
+            self.trigger, calibration=self.trigger_calibration, metrics=tuple(self.trigger_metrics) or None
+        )
+
+    def make_trigger(self, bound: dict[str, Any]) -> Trigger:
+        return make_trigger(self.trigger, **bound, **self.trigger_options())
 
 
 @dataclasses.dataclass
@@ -155,6 +168,14 @@ def _row(instance: dict[str, Any], rule: str, seed: int, run: _Run, draw: int = 
         extra = {**extra, "selector_sha": sel}
     if rec.trace is not None:
         extra = {**extra, "_trace": rec.trace}
+    trig = run.wrapper.trigger
+    if isinstance(trig, ReportsValues):  # the online trigger: per-chunk metric values, for offline sweeps
+        extra = {
+            **extra,
+            "trigger": trig.name,
+            "recovery_entry": run.info.get("recovery_entry"),
+            "trigger_values": trig.values(),
+        }
     return {
         "instance": instance["id"],
         "suite": instance["suite"],
@@ -302,7 +323,7 @@ def _unbranched(
     env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, rule: str, bound: dict, draw: _Draw
 ) -> dict:
     made = make_rule(rule, **bound, **rule_options(rule, selector=config.selector))
-    w = RecoveryWrapper(policy, made, make_trigger(config.trigger, **bound), config.recovery, trace=config.trace)
+    w = RecoveryWrapper(policy, made, config.make_trigger(bound), config.recovery, trace=config.trace)
     return {**run_recovery_episode(env, w, instance, seed=config.seed, draw=draw), "rule": rule}
 
 
@@ -346,7 +367,7 @@ class _Prefix:
 
 def _prefix(env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, bound: dict, d: _Draw) -> _Prefix:
     t0 = time.perf_counter()
-    w0 = RecoveryWrapper(policy, NoFix(), make_trigger(config.trigger, **bound), config.recovery, trace=config.trace)
+    w0 = RecoveryWrapper(policy, NoFix(), config.make_trigger(bound), config.recovery, trace=config.trace)
     obs, info = reset_episode(env, w0, instance, config.seed, d.policy_seed)
     pre = run_episode(env, w0, obs, info, hooks=_PauseAtTrigger(w0), noise=d.noise)
     snap = find_snapshotable(env).snapshot() if pre.paused else None

@@ -127,6 +127,15 @@ class Policy(Protocol):
 
 
 @runtime_checkable
+class ReportsExecution(Protocol):
+    """A ``Policy`` told which chunk the env actually executed (its ``step``'s chunk after any draw's
+    action noise): the episode loop calls ``executed(chunk)`` before the env runs it. The
+    ``RecoveryWrapper`` passes it on to a trigger that reads execution (``triggers.ObservesExecution``)."""
+
+    def executed(self, chunk: ActionChunk) -> None: ...
+
+
+@runtime_checkable
 class ActionPolicy(Protocol):
     """An *actions-only* policy (a plain VLA, e.g. one behind an openpi server): ``predict`` gives a chunk
     and no usable milestone (``None``). It runs the ``-Inject-`` benchmark under ``no-fix`` (and the other

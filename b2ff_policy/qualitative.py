@@ -145,7 +145,6 @@ def write_qualitative(
     from b2ff_policy.protocol import env_kwargs
     from b2ff_policy.recovery import RecoveryWrapper
     from b2ff_policy.rules import make_rule, rule_options
-    from b2ff_policy.triggers import make_trigger
 
     qdir = cfg.out / "qualitative"
     qdir.mkdir(parents=True, exist_ok=True)
@@ -172,7 +171,7 @@ def write_qualitative(
                 strip_ep = None
                 for r in shown:
                     bound = {"policy": policy, "suite": s}
-                    trigger = make_trigger(cfg.eval.trigger, **bound)
+                    trigger = cfg.eval.make_trigger(bound)
                     rule = make_rule(r, **bound, **rule_options(r, selector=cfg.eval.selector))
                     w = RecoveryWrapper(policy, rule, trigger, cfg.eval.recovery)
                     ep = record_episode(env, w, inst, cfg.eval.seed)

@@ -34,7 +34,7 @@ from b2ff_policy.protocol import (
     reset_policy,
 )
 from b2ff_policy.rules import RecoveryContext, Selection, SelectionRule
-from b2ff_policy.triggers import Trigger
+from b2ff_policy.triggers import Forks, ObservesExecution, Trigger
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,6 +95,7 @@ class RecoveryWrapper:
         if not self.foresight:
             check_actions_only(policy, [rule.name])
         self.chunk_length = policy.chunk_length
+        self.observes = isinstance(trigger, ObservesExecution)  # checked once: the trigger reads execution
         self.record = EpisodeRecord(trace=[] if trace else None)
         self._reset_state(seed=None)
 
@@ -106,6 +107,9 @@ class RecoveryWrapper:
         self.ctx: RecoveryContext | None = None
         self.history: list[Observation] = []
         self.rng = np.random.default_rng(seed)
+        # (t, chunk, obs, info) of the last decision point, shown to an observing trigger once the chunk
+        # has run: ``executed`` replaces the chunk with the one the env ran (after any action noise)
+        self.pending: tuple[int, ActionChunk, Observation, dict[str, Any]] | None = None
 
     def reset(
         self, instruction: str, *, seed: int | None = None, task: TaskInfo | None = None, rule_seed: int | None = None
@@ -132,13 +136,28 @@ class RecoveryWrapper:
         finally:
             dt = time.perf_counter() - t_call
             self.record.policy_seconds += dt
+        if self.observes:
+            self.pending = (self.t, a, obs, info or {})
         if self.record.trace is not None:  # the policy's chunk (before any draw's action noise)
             entry = {"t": self.t, "mode": self.record.modes[-1], "milestone": self._milestone_index}
             self.record.trace.append(entry | {"seconds": round(dt, 6), "action": np.asarray(a).tolist()})
         return a
 
+    def executed(self, chunk: ActionChunk) -> None:
+        """The chunk the env executes from this decision point (``protocol.ReportsExecution``)."""
+        if self.pending is not None:
+            self.pending = (self.pending[0], chunk, self.pending[2], self.pending[3])
+
+    def _show_trigger(self) -> None:
+        """Give an observing trigger the last decision point's executed chunk (once)."""
+        if self.pending is not None:
+            t, chunk, obs, info = self.pending
+            self.pending = None
+            self.trigger.observe(t, chunk, obs, info)  # type: ignore[attr-defined]
+
     def _step(self, obs: Observation, info: dict[str, Any] | None) -> ActionChunk:
         cfg, info = self.config, info or {}
+        self._show_trigger()
         if self.t == 0 and self.foresight:  # BuildBank from the clean o_0, before the first action
             t0 = time.perf_counter()
             self.record.bank = FamiliarFutureBank.build(self.policy, obs, cfg.bank.size)  # type: ignore[arg-type]
@@ -165,6 +184,7 @@ class RecoveryWrapper:
     def would_trigger(self, obs: Observation, info: dict[str, Any] | None = None) -> bool:
         """Whether ``step(obs, info)`` would enter recovery now (no state changes; triggers answer the
         same when asked twice at one decision point). The harness branches every rule from here."""
+        self._show_trigger()  # what step would show it first (once): the same answer either way
         if self.t == 0 or self.r > 0 or (self.fired and not self.config.retrigger):
             return False
         f = self.trigger.index(self.t + 1, obs, info or {})
@@ -172,13 +192,14 @@ class RecoveryWrapper:
 
     def fork(self, rule: SelectionRule) -> RecoveryWrapper:
         """A copy of this episode's wrapper state (bank, history, counters, rng, record) that continues
-        with ``rule``: shared-prefix branching. The policy and trigger objects are shared, so forking is
-        exact only for policies whose calls do not change their state (``deterministic``)."""
+        with ``rule``: shared-prefix branching. The policy object is shared, so forking is exact only for
+        policies whose calls do not change their state (``deterministic``); a stateful trigger is copied
+        (``triggers.Forks``), a stateless one shared."""
         w = RecoveryWrapper.__new__(RecoveryWrapper)
         w.policy, w.rule, w.trigger, w.config, w.chunk_length, w.foresight, w.tracing = (
             self.policy,
             rule,
-            self.trigger,
+            self.trigger.fork() if isinstance(self.trigger, Forks) else self.trigger,
             self.config,
             self.chunk_length,
             self.foresight,
@@ -187,6 +208,7 @@ class RecoveryWrapper:
         w.t, w.r, w.fired = self.t, self.r, self.fired
         w.selection, w.ctx = copy.copy(self.selection), copy.copy(self.ctx)
         w.history = list(self.history)
+        w.observes, w.pending = self.observes, self.pending
         w.rng = np.random.default_rng()
         w.rng.bit_generator.state = copy.deepcopy(self.rng.bit_generator.state)
         rec = self.record

@@ -18,7 +18,15 @@ from typing import Any
 
 import numpy as np
 
-from b2ff_policy.protocol import ForesightPolicy, NominalPolicy, Observation, Policy, TaskInfo, reset_policy
+from b2ff_policy.protocol import (
+    ForesightPolicy,
+    NominalPolicy,
+    Observation,
+    Policy,
+    ReportsExecution,
+    TaskInfo,
+    reset_policy,
+)
 
 ACTION_DIM = 7  # delta EEF pose (6) + gripper (1), LIBERO's OSC action
 
@@ -115,6 +123,7 @@ def run_episode(
     """
     hooks = hooks or EpisodeHooks()
     length = policy.chunk_length
+    tell = policy.executed if isinstance(policy, ReportsExecution) else None
     start = int(info.get("episode_sim_steps", 0))
     chunks = 0
 
@@ -133,6 +142,8 @@ def run_episode(
             return done(False, False, cut=True)
         if noise is not None:
             a = noise(a, info)
+        if tell is not None:
+            tell(a)
         term = trunc = False
         for row in a if per_action else (a,):
             obs, _, term, trunc, info = env.step(row)

@@ -3,14 +3,17 @@
 A trigger looks at each decision point and returns the chunk-level recovery index f, or None. The
 controlled trigger reads ``info["recovery_entry"]`` that the ``-Inject-`` env sets when the failure is
 applied (App. B.1); the delayed one fires k env steps later (the trigger-timing ablation, App. G.2).
-An online detector implements the same two methods.
+The online trigger (App. B.2, ``b2ff_policy/online``) estimates f from proprioceptive history: it
+declares ``ObservesExecution`` (the wrapper shows it each executed chunk) and ``Forks`` (a copy of its
+state per shared-prefix branch); the controlled and delayed triggers need neither.
 """
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
-from b2ff_policy.protocol import Observation
+from b2ff_policy.online.trigger import OnlineTrigger
+from b2ff_policy.protocol import ActionChunk, Observation
 from b2ff_policy.registry import bind, create
 
 
@@ -22,6 +25,32 @@ class Trigger(Protocol):
     def reset(self) -> None: ...
 
     def index(self, t: int, obs: Observation, info: dict[str, Any]) -> int | None: ...
+
+
+@runtime_checkable
+class ObservesExecution(Protocol):
+    """A trigger that reads what was executed: ``observe(t, chunk, obs, info)`` is called once per decision
+    chunk t (1-based) with the chunk the env executed from ``obs`` (after any draw's action noise) and
+    that decision point's ``info``, before ``index(t + 1, ...)`` is asked. ``index`` stays a pure function
+    of what was observed and its arguments: asked twice at one decision point, it answers the same."""
+
+    def observe(self, t: int, chunk: ActionChunk, obs: Observation, info: dict[str, Any]) -> None: ...
+
+
+@runtime_checkable
+class Forks(Protocol):
+    """A stateful trigger's copy for a branch (shared-prefix branching): the branch goes on from the same
+    history without touching the original's."""
+
+    def fork(self) -> Trigger: ...
+
+
+@runtime_checkable
+class ReportsValues(Protocol):
+    """A trigger whose per-chunk metric values go into the episode's row (``trigger_values``), so its
+    thresholds can be swept offline from one run (the detector's ROC)."""
+
+    def values(self) -> list[dict[str, Any]]: ...
 
 
 class ControlledTrigger:
@@ -60,7 +89,16 @@ class DelayedTrigger:
         return max(1, t - 1)  # the chunk just executed (k = 0 gives the controlled trigger's f)
 
 
-TRIGGERS: dict[str, Any] = {"controlled": ControlledTrigger, "delayed": DelayedTrigger}
+TRIGGERS: dict[str, Any] = {"controlled": ControlledTrigger, "delayed": DelayedTrigger, "online": OnlineTrigger}
+
+
+def trigger_options(name: str, **available: Any) -> dict[str, Any]:
+    """The run options (e.g. ``calibration``) that trigger ``name`` takes, among ``available`` (None values
+    left out): the harness passes each trigger only what it declares."""
+    import inspect
+
+    params = inspect.signature(TRIGGERS[name]).parameters if name in TRIGGERS else {}
+    return {k: v for k, v in available.items() if k in params and v is not None}
 
 
 def make_trigger(name: str, *, policy: Any = None, suite: str | None = None, **kwargs: Any) -> Trigger:

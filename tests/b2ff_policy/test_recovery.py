@@ -180,8 +180,8 @@ def test_delayed_trigger_fires_k_steps_late():
 def test_registries_name_the_closest():
     with pytest.raises(ValueError, match="did you mean 'fixed-near'"):
         make_rule("fixed-nearr")
-    with pytest.raises(ValueError, match="known: controlled, delayed"):
-        make_trigger("online")
+    with pytest.raises(ValueError, match="did you mean 'online'.*known: controlled, delayed, online"):
+        make_trigger("onlin")
     with pytest.raises(RuntimeError, match="'b2ff' is not bound"):  # the learned selector needs its binding
         make_rule("b2ff").select(None)
     for name in RULES:
