@@ -7,6 +7,9 @@ init-state ids never appear in ``test`` for the same task. Files are generated d
 
 ``object: null`` means "the task's goal object not yet in its goal state" (resolved at injection).
 ``recoverable: null`` is left for the scripted-expert issue to fill in.
+
+The ``standard`` split is not a file: every task's 50 standard LIBERO init states with no failure
+(``failure: null``), the paper's standard-LIBERO column, interleaved over tasks so a prefix covers them all.
 """
 
 from __future__ import annotations
@@ -22,6 +25,8 @@ from b2ff_gym.suites import DATA_DIR, SUITES, get_suite, num_tasks, task_meta
 
 INSTANCE_DIR = DATA_DIR / "instances"
 SPLITS: dict[str, int] = {"test": 150, "train": 100}
+STANDARD = "standard"  # the standard init states without a failure (generated, not committed)
+NO_FAILURE = "none"  # the failure type of a standard instance, in rows and tables
 INSTANCE_SEED = 20261213  # fixed: the committed files are a function of this seed only
 TEST_POOL_FRACTION = 0.5  # per task, the first half of a seeded permutation of init ids is test-only
 
@@ -107,14 +112,44 @@ def write_instances(seed: int = INSTANCE_SEED) -> list[Path]:
 def load_instances(suite: str, split: str = "test") -> list[dict[str, Any]]:
     """Committed instances of ``suite`` (``Goal`` / ``libero_goal``) and ``split`` (test / train).
 
-    Pass one to ``env.reset(options={"instance": inst})``.
+    Pass one to ``env.reset(options={"instance": inst})``. ``standard``: ``standard_instances``.
     """
+    if split == STANDARD:
+        return standard_instances(suite)
     if split not in SPLITS:
-        raise ValueError(f"split {split!r} is not one of {', '.join(SPLITS)}")
+        raise ValueError(f"split {split!r} is not one of {', '.join([*SPLITS, STANDARD])}")
     path = instance_path(suite, split)
     if not path.exists():
         raise FileNotFoundError(f"{path} is missing; run `b2ff make-instances`")
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+
+def standard_instances(suite: str) -> list[dict[str, Any]]:
+    """Every task's standard init states as failure-free instances, init-major (init 0 of every task first)."""
+    name = get_suite(suite).name
+    n_tasks = num_tasks(name)
+    n_init = max(task_meta(name, t)["n_init_states"] for t in range(n_tasks))
+    return [
+        {
+            "id": f"{name.lower()}-standard-t{t}-i{i:02d}",
+            "suite": name,
+            "split": STANDARD,
+            "task_id": t,
+            "init_state_id": i,
+            "failure": None,
+            "recoverable": True,
+        }
+        for i in range(n_init)
+        for t in range(n_tasks)
+        if i < task_meta(name, t)["n_init_states"]
+    ]
+
+
+def failure_of(inst: dict[str, Any]) -> tuple[str, int | None]:
+    """An instance's (failure type, bin); a standard instance's is (``NO_FAILURE``, None)."""
+    f = inst.get("failure")
+    return (NO_FAILURE, None) if f is None else (str(f["type"]), f.get("bin"))
 
 
 if __name__ == "__main__":

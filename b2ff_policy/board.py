@@ -26,10 +26,12 @@ from typing import Any
 
 import numpy as np
 
+from b2ff_gym.instances import NO_FAILURE
 from b2ff_policy import stats
 from b2ff_policy.draws import SEED_DRAWS
 from b2ff_policy.provenance import LEADERBOARD_SCHEMA, schema_comment
 from b2ff_policy.rules import is_deployable
+from b2ff_policy.triggers import parse_rule_label
 
 TYPES = ("gripper_xy", "object_xy", "object_laydown")
 TYPE_SHORT = {"gripper_xy": "Grip.", "object_xy": "Obj.", "object_laydown": "Lay."}
@@ -45,7 +47,7 @@ RESAMPLES = 10_000  # bootstrap resamples
 
 
 def _deployable(rule: str) -> bool:
-    return rule not in SHOWN and is_deployable(rule)
+    return rule not in SHOWN and is_deployable(parse_rule_label(rule)[0])
 
 
 def shown(rule: str) -> str:
@@ -100,7 +102,8 @@ def report(
 
     An instance with a row whose failure was not injected (``injected`` false: the episode ended before
     the failure step, or no valid perturbation existed) tests no recovery: it is listed under
-    ``uninjected`` and left out of every rate and pair of its suite."""
+    ``uninjected`` and left out of every rate and pair of its suite. A standard instance (no failure
+    asked for: ``--split standard``) is always rated."""
     seed, n_draws = cfg.eval.seed, max(1, int(cfg.eval.draws))
     derived = ORACLE in rules and NO_FIX in rules
     table_rules = (*rules, ORACLE_NO_FIX) if derived else tuple(rules)
@@ -123,7 +126,14 @@ def report(
                 for j in range(n_draws):
                     rows[(i, ORACLE_NO_FIX, j)] = _oracle_no_fix(rows[(i, ORACLE, j)], rows[(i, NO_FIX, j)])
         missing += sum(rows[(i, r, 0)] is None for i in ids for r in rules)
-        uninjected[s] = [i for i in ids if any(rows[(i, r, 0)] and not rows[(i, r, 0)]["injected"] for r in rules)]
+        uninjected[s] = [
+            i
+            for i in ids
+            if any(
+                rows[(i, r, 0)] and not rows[(i, r, 0)]["injected"] and rows[(i, r, 0)]["type"] != NO_FAILURE
+                for r in rules
+            )
+        ]
         branching[s] = sorted({x.get("branching") or "" for x in rows.values() if x is not None} - {""})
         for (_, r, _), x in rows.items():  # the steps a run executed count whether or not the instance is rated
             if x is not None and r != ORACLE_NO_FIX:

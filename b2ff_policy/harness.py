@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from b2ff_gym.instances import failure_of
 from b2ff_gym.snapshot import find_snapshotable
 from b2ff_policy.draws import DRAW_FROM, ActionNoise, draw_seed
 from b2ff_policy.protocol import (
@@ -174,14 +175,15 @@ def _row(instance: dict[str, Any], rule: str, seed: int, run: _Run, draw: int = 
             **extra,
             "trigger": trig.name,
             "recovery_entry": run.info.get("recovery_entry"),
+            "trigger_sha": getattr(trig, "calibration_sha", None),
             "trigger_values": trig.values(),
         }
     return {
         "instance": instance["id"],
         "suite": instance["suite"],
         "task_id": instance["task_id"],
-        "type": instance["failure"]["type"],
-        "bin": instance["failure"]["bin"],
+        "type": failure_of(instance)[0],
+        "bin": failure_of(instance)[1],
         "rule": rule,
         "seed": seed,
         "draw": draw,

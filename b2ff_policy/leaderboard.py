@@ -45,6 +45,7 @@ from typing import Annotated, Any
 import numpy as np
 import tyro
 
+from b2ff_gym.instances import failure_of
 from b2ff_gym.jobs import BACKENDS, load_done, run_jobs
 from b2ff_policy import provenance
 from b2ff_policy.board import TYPES, report, shas, write_markdown
@@ -54,6 +55,7 @@ from b2ff_policy.policies import PolicySpec, make_policy, resolve_factory
 from b2ff_policy.rules import is_deployable
 from b2ff_policy.runs import machine, one_torch_thread, row_key
 from b2ff_policy.trace import TRACE_FILE, write_trace
+from b2ff_policy.triggers import CONTROLLED, parse_rule_label, rule_label
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,7 +72,9 @@ class LeaderboardConfig:
     # policy spec: TARGET[,KEY=VALUE...], TARGET a registered name, an entry point or module:factory;
     # "{suite}" in a value is the suite (b2ff_policy.policies), e.g. reference,checkpoint=runs/policy/{suite}
     policy: str = "reference"
-    split: str = "test"  # instance split (test: held out; train: for choosing things)
+    # instance split (test: held out; train: for choosing things; standard: the 50 standard init states
+    # of every task, no failure: the standard-LIBERO column)
+    split: str = "test"
     # instances per suite, balanced over failure types; 0: the whole split (150 on test);
     # None: quick, 12 in all split over the suites
     n: int | None = None
@@ -124,7 +128,7 @@ def balanced(insts: list[dict[str, Any]], n: int) -> list[dict[str, Any]]:
         return usable
     by_type: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for i in usable:
-        by_type[i["failure"]["type"]].append(i)
+        by_type[failure_of(i)[0]].append(i)
     queues = [list(by_type[t]) for t in sorted(by_type)]
     out: list[dict[str, Any]] = []
     while len(out) < n:
@@ -165,12 +169,17 @@ def _worker(job: _Job) -> list[dict]:
     _, how = branching_mode(policy, env, job.config.branching)
     rows: list[dict] = []
     try:
-        for inst, rules, draws in job.items:
-            cfg = dataclasses.replace(job.config, rules=rules)
-            try:
-                got = run_instance(env, policy, inst, cfg, want_context=job.want_context, draws=draws)
-            except TransportError as err:  # not a result: marked, left out of the board, rerun on resume
-                got = transport_rows(inst, rules, draws, cfg.seed, str(err))
+        for inst, labels, draws in job.items:
+            got = []
+            for trig, rules in _by_trigger(labels).items():  # one shared prefix per trigger
+                cfg = dataclasses.replace(job.config, rules=rules, trigger=trig)
+                try:
+                    part = run_instance(
+                        env, policy, inst, cfg, want_context=job.want_context and trig == CONTROLLED, draws=draws
+                    )
+                except TransportError as err:  # not a result: marked, left out of the board, rerun on resume
+                    part = transport_rows(inst, rules, draws, cfg.seed, str(err))
+                got += [r | {"rule": rule_label(r["rule"], trig)} for r in part]
             for r in got:
                 extra = {"draw_noise": noise} if r["draw"] > 0 else {}  # draw 0 has none
                 rows.append(
@@ -183,12 +192,22 @@ def _worker(job: _Job) -> list[dict]:
     return rows
 
 
+def _by_trigger(labels: tuple[str, ...]) -> dict[str, tuple[str, ...]]:
+    """Rule labels (``b2ff``, ``b2ff@online``) grouped as {trigger: plain rule names}."""
+    out: dict[str, list[str]] = {}
+    for label in labels:
+        rule, trig = parse_rule_label(label)
+        out.setdefault(trig, []).append(rule)
+    return {t: tuple(r) for t, r in out.items()}
+
+
 def transport_rows(
     inst: dict[str, Any], rules: tuple[str, ...], draws: tuple[int, ...], seed: int, why: str
 ) -> list[dict[str, Any]]:
     """The rows of an instance whose remote policy could not be reached or timed out: marked with
     ``transport_error`` (the reason), so the board leaves them out and a resume reruns them."""
-    base = {k: inst[k] for k in ("suite", "task_id")} | {"type": inst["failure"]["type"], "bin": inst["failure"]["bin"]}
+    ftype, fbin = failure_of(inst)
+    base = {k: inst[k] for k in ("suite", "task_id")} | {"type": ftype, "bin": fbin}
     return [
         {"instance": inst["id"], **base, "rule": r, "seed": seed, "draw": j, "success": False, "error": why}
         | {"transport_error": why}
@@ -228,6 +247,8 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     insts = {s: balanced(load_instances(s, cfg.split), n) for s in suites}
     ecfg = dataclasses.replace(cfg.eval, rules=rules)
     offline = [r for r in rules if not is_deployable(r)]  # the oracle: its labels are stored as HDF5
+    if cfg.eval.trigger != CONTROLLED:  # every rule under that trigger too, beside the controlled rows
+        rules = (*rules, *(rule_label(r, cfg.eval.trigger) for r in rules))
     cfg.out.mkdir(parents=True, exist_ok=True)
     path = cfg.out / "episodes.jsonl"
     done = finished(load_done(path, row_key))
@@ -236,12 +257,13 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
         _check_fingerprint(done, policy_of, s, labels[s], {i["id"] for i in insts[s]}, path)
     _check_draw_noise(done, noise_label(cfg.eval.draw_sigma, cfg.eval.draw_from), path)
     _check_selectors(done, rules, policy_of, cfg, suites)
+    _check_trigger(done, cfg)
     draws = range(cfg.eval.draws)
     per_draw_contexts = cfg.eval.draw_from == "start"  # each draw moved the failure context: its own sample
     oracle_draws = draws if cfg.oracle_draws else range(1)
 
-    def draws_of(rule: str) -> range:
-        return draws if is_deployable(rule) else oracle_draws
+    def draws_of(label: str) -> range:
+        return draws if is_deployable(parse_rule_label(label)[0]) else oracle_draws
 
     jobs = []
     for s in suites:
@@ -372,7 +394,8 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     if cfg.qualitative > 0:
         from b2ff_policy.qualitative import write_qualitative
 
-        summary["qualitative"] = write_qualitative(cfg, suites, labels, insts, rules, done, summary)
+        shown = tuple(r for r in rules if parse_rule_label(r)[1] == CONTROLLED)  # filmstrips: controlled rows
+        summary["qualitative"] = write_qualitative(cfg, suites, labels, insts, shown, done, summary)
         (cfg.out / "leaderboard.json").write_text(json.dumps(summary, indent=1, default=str) + "\n")
         write_markdown(cfg.out, summary)
     print((cfg.out / "leaderboard.md").read_text())
@@ -515,15 +538,34 @@ def _check_selectors(
     """Refuse to resume into rows of a learned rule that another selector chose (its ``selector_sha``)."""
     from b2ff_policy.selector.rule import find_selector, selector_sha
 
+    plain = {parse_rule_label(r)[0] for r in rules}
     for rule in LEARNED:
-        for s in suites if rule in rules else ():
-            have = {r.get("selector_sha") for k, r in done.items() if k[2] == rule and r["suite"] == s} - {None}
+        for s in suites if rule in plain else ():
+            have = {
+                r.get("selector_sha") for k, r in done.items() if parse_rule_label(k[2])[0] == rule and r["suite"] == s
+            } - {None}
             now = selector_sha(find_selector(policy_of(s), s, cfg.eval.selector, rule)) if have else None
             if have - {now}:
                 raise ValueError(
                     f"{cfg.out / 'episodes.jsonl'} holds {rule!r} rows on {s} of another selector "
                     f"({', '.join(sorted(have - {now}))}; now {now}): use another --out, or delete those rows"
                 )
+
+
+def _check_trigger(done: dict, cfg: LeaderboardConfig) -> None:
+    """Refuse to resume into rows of a calibrated trigger made with another calibration (``trigger_sha``)."""
+    trig = cfg.eval.trigger
+    have = {r.get("trigger_sha") for k, r in done.items() if parse_rule_label(k[2])[1] == trig} - {None}
+    if not have:
+        return
+    from b2ff_policy.online.calibration import SHIPPED, calibration_sha
+
+    now = calibration_sha(cfg.eval.trigger_calibration or SHIPPED)
+    if have - {now}:
+        raise ValueError(
+            f"{cfg.out / 'episodes.jsonl'} holds {trig!r} rows of another trigger calibration "
+            f"({', '.join(sorted(have - {now}))}; now {now}): use another --out, or delete those rows"
+        )
 
 
 def _check_draw_noise(done: dict, now: str, path: Path) -> None:

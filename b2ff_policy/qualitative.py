@@ -141,10 +141,12 @@ def write_qualitative(
     import imageio.v2 as imageio
 
     from b2ff_gym.env import B2FFLiberoEnv
+    from b2ff_gym.instances import failure_of
     from b2ff_policy.policies import make_policy
     from b2ff_policy.protocol import env_kwargs
     from b2ff_policy.recovery import RecoveryWrapper
     from b2ff_policy.rules import make_rule, rule_options
+    from b2ff_policy.triggers import CONTROLLED, make_trigger
 
     qdir = cfg.out / "qualitative"
     qdir.mkdir(parents=True, exist_ok=True)
@@ -165,13 +167,13 @@ def write_qualitative(
                 entry: dict[str, Any] = {
                     "suite": s,
                     "instance": inst["id"],
-                    "type": inst["failure"]["type"],
+                    "type": failure_of(inst)[0],
                     "videos": [],
                 }
                 strip_ep = None
                 for r in shown:
                     bound = {"policy": policy, "suite": s}
-                    trigger = cfg.eval.make_trigger(bound)
+                    trigger = make_trigger(CONTROLLED, **bound)  # the controlled rows' episodes
                     rule = make_rule(r, **bound, **rule_options(r, selector=cfg.eval.selector))
                     w = RecoveryWrapper(policy, rule, trigger, cfg.eval.recovery)
                     ep = record_episode(env, w, inst, cfg.eval.seed)

@@ -92,6 +92,21 @@ class DelayedTrigger:
 TRIGGERS: dict[str, Any] = {"controlled": ControlledTrigger, "delayed": DelayedTrigger, "online": OnlineTrigger}
 
 
+CONTROLLED = "controlled"
+
+
+def rule_label(rule: str, trigger: str) -> str:
+    """A board row's rule under ``trigger``: the rule itself under the controlled trigger, else
+    ``rule@trigger`` (``b2ff@online``), so the rows of both triggers sit side by side in one board."""
+    return rule if trigger == CONTROLLED else f"{rule}@{trigger}"
+
+
+def parse_rule_label(label: str) -> tuple[str, str]:
+    """(rule, trigger) of a board row's rule label (``rule_label``'s inverse)."""
+    rule, _, trigger = label.partition("@")
+    return rule, trigger or CONTROLLED
+
+
 def trigger_options(name: str, **available: Any) -> dict[str, Any]:
     """The run options (e.g. ``calibration``) that trigger ``name`` takes, among ``available`` (None values
     left out): the harness passes each trigger only what it declares."""

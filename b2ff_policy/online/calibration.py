@@ -136,6 +136,17 @@ def save(cals: list[SuiteCalibration], out: str | Path, config: CalibrationConfi
     return out
 
 
+def calibration_sha(path: str | Path) -> str:
+    """16 hex digits over a calibration dir's config.json and weights."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in ("config.json", "model.safetensors"):
+        if (Path(path) / name).exists():
+            h.update((Path(path) / name).read_bytes())
+    return h.hexdigest()[:16]
+
+
 def load(path: str | Path, suite: str) -> SuiteCalibration:
     """One suite's calibration from a dir written by ``save``; a clear error if it has none."""
     from safetensors.numpy import load_file

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from b2ff_policy.online.calibration import SHIPPED, SuiteCalibration, load
+from b2ff_policy.online.calibration import SHIPPED, SuiteCalibration, calibration_sha, load
 from b2ff_policy.online.metrics import METRICS, Trajectory, make_metric
 
 
@@ -34,6 +34,7 @@ class OnlineTrigger:
             make_metric(m)
         self.path, self.only = calibration, tuple(metrics) if metrics else None
         self.cal: SuiteCalibration | None = None
+        self.calibration_sha: str | None = None  # rows carry it: a resumed board never mixes calibrations
         self.reset()
 
     def bind(self, *, policy: Any, suite: str | None) -> None:
@@ -62,6 +63,7 @@ class OnlineTrigger:
         if missing:
             raise ValueError(f"the trigger calibration at {where} ({suite}) has no {', '.join(missing)}")
         self.cal, self.enabled = cal, tuple(enabled)
+        self.calibration_sha = calibration_sha(where)
         self.metrics = {m: METRICS[m]() for m in cal.thresholds}
 
     # ------------------------------------------------------------------ Trigger
@@ -81,6 +83,9 @@ class OnlineTrigger:
         self.task = int(info["task_id"]) if info.get("task_id") is not None else self.task
         self.states.append(np.asarray(obs["state"], np.float64).copy())
         self.chunks.append(np.asarray(chunk, np.float64).copy())
+        k = len(self.chunks) - 1  # obs is chunk k's result: log its scores even after the trigger fired
+        if self.cal is not None and k >= 1 and k not in self.log:
+            self.log[k] = self._scores(self.states, self.chunks[:k])
 
     def index(self, t: int, obs: Any, info: dict[str, Any]) -> int | None:
         if self.cal is None:
@@ -96,16 +101,17 @@ class OnlineTrigger:
                 "(RecoveryWrapper does; a custom loop calls trigger.observe)"
             )
         scores = self.scores(obs)
-        self.log[k] = scores
+        self.log.setdefault(k, scores)
         crossed = any(scores[m] > self.cal.thresholds[m] for m in self.enabled)
         return k if crossed else None
 
     def scores(self, obs: Any) -> dict[str, float]:
         """Every calibrated metric's score after the last observed chunk, whose result is ``obs``."""
+        return self._scores([*self.states, np.asarray(obs["state"], np.float64)], self.chunks)
+
+    def _scores(self, states: list[np.ndarray], chunks: list[np.ndarray]) -> dict[str, float]:
         assert self.cal is not None and self.task is not None
-        traj = Trajectory(
-            self.task, np.stack(self.states + [np.asarray(obs["state"], np.float64)]), np.stack(self.chunks)
-        )
+        traj = Trajectory(self.task, np.stack(states), np.stack(chunks))
         return {
             m: float(met.scores(self.cal.params[m], traj, start=traj.n_chunks - 1)[0])
             for m, met in self.metrics.items()

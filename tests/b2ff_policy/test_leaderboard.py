@@ -132,6 +132,53 @@ def test_report_says_when_a_suite_ran_unbranched(tmp_path):
     assert f"- Object: {why}." in (tmp_path / "leaderboard.md").read_text()
 
 
+def test_online_rows_sit_beside_the_controlled_ones_and_pair_with_no_fix(tmp_path):
+    """``--trigger online``: every rule also as ``rule@online``, paired against the controlled no-fix."""
+    from b2ff_policy.leaderboard import _by_trigger
+    from b2ff_policy.triggers import parse_rule_label, rule_label
+
+    assert rule_label("b2ff", "controlled") == "b2ff" and rule_label("b2ff", "online") == "b2ff@online"
+    assert parse_rule_label("b2ff@online") == ("b2ff", "online") and parse_rule_label("oracle") == (
+        "oracle",
+        "controlled",
+    )
+    assert _by_trigger(("no-fix", "b2ff", "no-fix@online", "b2ff@online")) == {
+        "controlled": ("no-fix", "b2ff"),
+        "online": ("no-fix", "b2ff"),
+    }
+    cfg = LeaderboardConfig(out=tmp_path, suites=("Object",))
+    insts = {"Object": [_inst(i, "gripper_xy") for i in range(4)]}
+    outcome = {"no-fix": [True, False, False, True], "fixed-current": [True, True, False, True]}
+    outcome["fixed-current@online"] = [False, True, False, True]
+    done = {}
+    for rule, oks in outcome.items():
+        for inst, ok in zip(insts["Object"], oks, strict=True):
+            row = {"instance": inst["id"], "rule": rule, "type": "gripper_xy", "success": ok, "injected": True}
+            done[("ck", inst["id"], rule, 0, 0)] = row | {"sim_steps": 10}
+    sm = report(cfg, ["Object"], {"Object": "ck"}, insts, tuple(outcome), done)
+    t = sm["mcnemar_vs_no_fix"]["fixed-current@online"]["Object"]
+    assert (t["rule_only"], t["no_fix_only"]) == (1, 1)
+    assert "| fixed-current@online | 50.0" in (tmp_path / "leaderboard.md").read_text()
+
+
+def test_standard_instances_are_rated_without_an_injection(tmp_path):
+    from b2ff_gym.instances import load_instances
+
+    std = load_instances("Object", "standard")
+    assert len(std) == 500 and len({i["id"] for i in std}) == 500
+    assert [i["task_id"] for i in std[:10]] == list(range(10)) and all(i["failure"] is None for i in std)
+    assert {i["init_state_id"] for i in std} == set(range(50))
+    cfg = LeaderboardConfig(out=tmp_path, suites=("Object",), split="standard")
+    insts = {"Object": std[:3]}
+    done = {
+        ("ck", i["id"], "no-fix", 0, 0): {"instance": i["id"], "rule": "no-fix", "type": "none", "success": ok}
+        | {"injected": False, "sim_steps": 5}
+        for i, ok in zip(std[:3], (True, True, False), strict=True)
+    }
+    sm = report(cfg, ["Object"], {"Object": "ck"}, insts, ("no-fix",), done)
+    assert sm["uninjected"] == {"Object": []} and sm["cells"]["no-fix"]["Object/all"]["k"] == 2
+
+
 @pytest.mark.slow
 @pytest.mark.ci_slow
 def test_real_short_leaderboard_run_and_resume(tmp_path):
