@@ -238,3 +238,31 @@ def test_the_wrapper_shows_the_trigger_each_executed_chunk_after_noise():
         np.testing.assert_array_equal(seen, executed)
     twin = w.fork(make_rule("no-fix"))
     assert twin.trigger is not rec and twin.trigger.seen == rec.seen
+
+
+def _row(vals, entry, ftype="gripper_xy"):
+    return {
+        "type": ftype,
+        "recovery_entry": entry,
+        "trigger_values": [{"k": k + 1, "tj": v, "dl": 0.0} for k, v in enumerate(vals)],
+    }
+
+
+def test_detector_counts_detection_delay_early_and_false_triggers():
+    from b2ff_policy.online.detector import OR, outcome, suite_detector
+
+    s = np.asarray([0.1, 0.2, 5.0, 0.3, 7.0])
+    assert outcome(s, 1.0, 3) == {"k": 3, "detected": True, "early": False, "delay": 0}
+    assert outcome(s, 1.0, 2) == {"k": 3, "detected": True, "early": False, "delay": 1}
+    assert outcome(s, 1.0, 4)["early"] and not outcome(s, 1.0, 4)["detected"]  # fired before: the window is spent
+    assert outcome(s, 9.0, 3) == {"k": None, "detected": False, "early": False, "delay": None}
+    injected = [_row([0.1, 0.2, 5.0, 0.3], 3), _row([0.1, 4.0, 0.2, 0.2], 3, "object_xy"), _row([0.1] * 4, 2)]
+    nominal = [_row([0.1, 0.3, 0.2], None), _row([0.2, 1.5, 0.1], None)]
+    d = suite_detector(injected, nominal, ("tj", "dl"), {"tj": 1.0, "dl": 1.0}, ("gripper_xy", "object_xy"))
+    tj = d["tj"]
+    assert tj["per_type"]["gripper_xy"]["detected"] == 0.5 and tj["per_type"]["object_xy"]["early"] == 1.0
+    assert tj["per_type"]["all"]["delay_median"] == 0.0 and tj["false_trigger_share"] == 0.5
+    assert d[OR]["per_type"]["all"]["detected"] == pytest.approx(1 / 3)  # the OR of tj and a silent dl is tj
+    assert 0.0 <= tj["auc"] <= 1.0 and tj["roc"]["fpr"][0] == 0.0 and tj["roc"]["fpr"][-1] == 1.0
+    perfect = suite_detector([_row([0.1, 9.0], 2)], [_row([0.1, 0.2], None)], ("tj",), {"tj": 1.0}, ("gripper_xy",))
+    assert perfect["tj"]["auc"] == pytest.approx(1.0)
