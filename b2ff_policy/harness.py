@@ -58,6 +58,7 @@ class EvalConfig:
     # calibrated for this policy) and, if given, the metrics it ORs instead of the suite's enabled set
     trigger_calibration: str | None = None
     trigger_metrics: tuple[str, ...] = ()
+    trigger_delay: int | None = None  # the delayed trigger's env steps after the injection (default: its own)
     recovery: RecoveryConfig = RecoveryConfig()  # M, Delta, W, history (paper Sec. 4.1)
     seed: int = 0  # the policy's seed and, with the instance id, the rules' rng (rule_seed)
     branching: str = "auto"  # shared-prefix branching: auto (on for a deterministic policy) | on | off
@@ -95,7 +96,10 @@ class EvalConfig:
     def trigger_options(self) -> dict[str, Any]:
         """What the configured trigger takes of the trigger options (the online one: calibration, metrics)."""
         return trigger_options(
-            self.trigger, calibration=self.trigger_calibration, metrics=tuple(self.trigger_metrics) or None
+            self.trigger,
+            calibration=self.trigger_calibration,
+            metrics=tuple(self.trigger_metrics) or None,
+            delay_steps=self.trigger_delay,
         )
 
     def make_trigger(self, bound: dict[str, Any]) -> Trigger:

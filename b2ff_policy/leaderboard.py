@@ -90,6 +90,9 @@ class LeaderboardConfig:
     # resume into rows made with other physics (MuJoCo, robosuite, LIBERO, NumPy, Torch, CPU) or another
     # policy; provenance.json records every session and which fields mix
     allow_mixed: bool = False
+    # with another --trigger (online, delayed): also run every rule under the controlled trigger, so the
+    # board shows both (rows of the other trigger are named rule@trigger)
+    controlled_rows: bool = True
 
     def validate(self) -> None:
         if self.backend not in BACKENDS:
@@ -247,8 +250,10 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     insts = {s: balanced(load_instances(s, cfg.split), n) for s in suites}
     ecfg = dataclasses.replace(cfg.eval, rules=rules)
     offline = [r for r in rules if not is_deployable(r)]  # the oracle: its labels are stored as HDF5
-    if cfg.eval.trigger != CONTROLLED:  # every rule under that trigger too, beside the controlled rows
-        rules = (*rules, *(rule_label(r, cfg.eval.trigger) for r in rules))
+    if cfg.eval.trigger != CONTROLLED:  # every rule under that trigger, by default beside the controlled rows
+        other = tuple(rule_label(r, cfg.eval.trigger) for r in rules)
+        rules = (*rules, *other) if cfg.controlled_rows else other
+        offline = offline if cfg.controlled_rows else []
     cfg.out.mkdir(parents=True, exist_ok=True)
     path = cfg.out / "episodes.jsonl"
     done = finished(load_done(path, row_key))
