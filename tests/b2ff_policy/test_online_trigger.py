@@ -266,3 +266,35 @@ def test_detector_counts_detection_delay_early_and_false_triggers():
     assert 0.0 <= tj["auc"] <= 1.0 and tj["roc"]["fpr"][0] == 0.0 and tj["roc"]["fpr"][-1] == 1.0
     perfect = suite_detector([_row([0.1, 9.0], 2)], [_row([0.1, 0.2], None)], ("tj",), {"tj": 1.0}, ("gripper_xy",))
     assert perfect["tj"]["auc"] == pytest.approx(1.0)
+
+
+def test_calibration_rollouts_start_from_sampled_placements_only(monkeypatch, tmp_path):
+    """Calibration never reads the standard init states (they measure false triggers) nor a test instance."""
+    import b2ff_gym.env
+    import b2ff_policy.policies
+    from b2ff_policy.online import collect
+
+    seen = []
+
+    class Env(FakeInjectEnv):
+        def __init__(self, suite, task_id=None, **kw):
+            super().__init__(L=5, horizon=30)
+            self.task = task_id
+
+        def reset(self, seed=None, options=None):
+            seen.append(dict(options))
+            obs, info = super().reset(seed=seed, options=options)
+            return obs, info | {"task_id": self.task}
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(b2ff_gym.env, "B2FFLiberoEnv", Env)
+    monkeypatch.setattr(b2ff_policy.policies, "make_policy", lambda spec, suite: DeterministicFake())
+    rows = collect._run_task(("fake", "Object", 3, [0, 1, 2]))
+    assert seen == [{"task_id": 3, "placement_seed": collect.CALIBRATION_SEED_BASE + r} for r in range(3)]
+    assert all(len(r["states"]) == len(r["chunks"]) + 1 for r in rows)
+    from b2ff_gym.demos import PLACEMENT_SEED_BASE
+    from b2ff_policy.reference.dagger import TAKEOVER_SEED_BASE
+
+    assert collect.CALIBRATION_SEED_BASE > TAKEOVER_SEED_BASE + 10_000 > PLACEMENT_SEED_BASE + 10_000  # disjoint seeds
