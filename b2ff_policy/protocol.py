@@ -129,10 +129,11 @@ class Policy(Protocol):
 @runtime_checkable
 class ReportsExecution(Protocol):
     """A ``Policy`` told which chunk the env actually executed (its ``step``'s chunk after any draw's
-    action noise): the episode loop calls ``executed(chunk)`` before the env runs it. The
-    ``RecoveryWrapper`` passes it on to a trigger that reads execution (``triggers.ObservesExecution``)."""
+    action noise) and what it led to: the episode loop calls ``executed(chunk, obs, info)`` after the env
+    ran it. The ``RecoveryWrapper`` passes it on to a trigger that reads execution
+    (``triggers.ObservesExecution``)."""
 
-    def executed(self, chunk: ActionChunk) -> None: ...
+    def executed(self, chunk: ActionChunk, obs: Observation, info: dict[str, Any]) -> None: ...
 
 
 @runtime_checkable

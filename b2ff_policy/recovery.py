@@ -107,9 +107,10 @@ class RecoveryWrapper:
         self.ctx: RecoveryContext | None = None
         self.history: list[Observation] = []
         self.rng = np.random.default_rng(seed)
-        # (t, chunk, obs, info) of the last decision point, shown to an observing trigger once the chunk
-        # has run: ``executed`` replaces the chunk with the one the env ran (after any action noise)
-        self.pending: tuple[int, ActionChunk, Observation, dict[str, Any]] | None = None
+        # (t, chunk) of the last decision point, not yet shown to an observing trigger with its result:
+        # ``executed`` shows it at once (the chunk the env ran, after any action noise); otherwise the next
+        # ``step`` does, with the policy's chunk
+        self.pending: tuple[int, ActionChunk] | None = None
 
     def reset(
         self, instruction: str, *, seed: int | None = None, task: TaskInfo | None = None, rule_seed: int | None = None
@@ -137,27 +138,31 @@ class RecoveryWrapper:
             dt = time.perf_counter() - t_call
             self.record.policy_seconds += dt
         if self.observes:
-            self.pending = (self.t, a, obs, info or {})
+            self.pending = (self.t, a)
         if self.record.trace is not None:  # the policy's chunk (before any draw's action noise)
             entry = {"t": self.t, "mode": self.record.modes[-1], "milestone": self._milestone_index}
             self.record.trace.append(entry | {"seconds": round(dt, 6), "action": np.asarray(a).tolist()})
         return a
 
-    def executed(self, chunk: ActionChunk) -> None:
-        """The chunk the env executes from this decision point (``protocol.ReportsExecution``)."""
+    def executed(self, chunk: ActionChunk, obs: Observation, info: dict[str, Any]) -> None:
+        """The env ran ``chunk`` (after any action noise) from this decision point and returned (obs, info)
+        (``protocol.ReportsExecution``): an observing trigger sees it now, the episode's last chunk included."""
         if self.pending is not None:
-            self.pending = (self.pending[0], chunk, self.pending[2], self.pending[3])
+            self.pending = (self.pending[0], chunk)
+            self._show_trigger(obs, info)
 
-    def _show_trigger(self) -> None:
-        """Give an observing trigger the last decision point's executed chunk (once)."""
+    def _show_trigger(self, obs: Observation, info: dict[str, Any] | None) -> None:
+        """Show an observing trigger the last decision point's chunk and its result ``obs`` (once)."""
         if self.pending is not None:
-            t, chunk, obs, info = self.pending
+            t, chunk = self.pending
             self.pending = None
-            self.trigger.observe(t, chunk, obs, info)  # type: ignore[attr-defined]
+            self.trigger.observe(t, chunk, obs, info or {})  # type: ignore[attr-defined]
 
     def _step(self, obs: Observation, info: dict[str, Any] | None) -> ActionChunk:
         cfg, info = self.config, info or {}
-        self._show_trigger()
+        if self.t == 0 and self.observes:  # the episode's first observation
+            self.trigger.observe(0, None, obs, info)  # type: ignore[attr-defined]
+        self._show_trigger(obs, info)
         if self.t == 0 and self.foresight:  # BuildBank from the clean o_0, before the first action
             t0 = time.perf_counter()
             self.record.bank = FamiliarFutureBank.build(self.policy, obs, cfg.bank.size)  # type: ignore[arg-type]
@@ -184,7 +189,7 @@ class RecoveryWrapper:
     def would_trigger(self, obs: Observation, info: dict[str, Any] | None = None) -> bool:
         """Whether ``step(obs, info)`` would enter recovery now (no state changes; triggers answer the
         same when asked twice at one decision point). The harness branches every rule from here."""
-        self._show_trigger()  # what step would show it first (once): the same answer either way
+        self._show_trigger(obs, info)  # what step would show it first (once): the same answer either way
         if self.t == 0 or self.r > 0 or (self.fired and not self.config.retrigger):
             return False
         f = self.trigger.index(self.t + 1, obs, info or {})

@@ -66,7 +66,8 @@ class EpisodeHooks:
     """What a caller adds to ``run_episode``; every method is optional (the defaults do nothing).
 
     Call order per decision point: ``pause`` → policy ``step`` → (chunk validated) → ``on_chunk`` →
-    env step(s), each followed by ``on_step`` → ``on_decision``.
+    env step(s), each followed by ``on_step`` → the policy's ``executed`` (``ReportsExecution``) →
+    ``on_decision``.
     """
 
     def pause(self, obs: Observation, info: dict[str, Any]) -> bool:
@@ -142,14 +143,14 @@ def run_episode(
             return done(False, False, cut=True)
         if noise is not None:
             a = noise(a, info)
-        if tell is not None:
-            tell(a)
         term = trunc = False
         for row in a if per_action else (a,):
             obs, _, term, trunc, info = env.step(row)
             hooks.on_step(obs, info)
             if term or trunc:
                 break
+        if tell is not None:
+            tell(a, obs, info)
         chunks += 1
         hooks.on_decision(obs, info)
         if term or trunc:

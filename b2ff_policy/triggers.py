@@ -29,12 +29,12 @@ class Trigger(Protocol):
 
 @runtime_checkable
 class ObservesExecution(Protocol):
-    """A trigger that reads what was executed: ``observe(t, chunk, obs, info)`` is called once per decision
-    chunk t (1-based) with the chunk the env executed from ``obs`` (after any draw's action noise) and
-    that decision point's ``info``, before ``index(t + 1, ...)`` is asked. ``index`` stays a pure function
-    of what was observed and its arguments: asked twice at one decision point, it answers the same."""
+    """A trigger that reads what was executed: ``observe(t, chunk, obs, info)`` says chunk t (1-based, the
+    one the env ran, after any draw's action noise) led to ``obs`` / ``info``; ``observe(0, None, obs, info)``
+    gives the episode's first observation. The wrapper calls it before ``index(t + 1, ...)``; ``index``
+    stays a pure function of what was observed: asked twice at one decision point, it answers the same."""
 
-    def observe(self, t: int, chunk: ActionChunk, obs: Observation, info: dict[str, Any]) -> None: ...
+    def observe(self, t: int, chunk: ActionChunk | None, obs: Observation, info: dict[str, Any]) -> None: ...
 
 
 @runtime_checkable

@@ -1,8 +1,8 @@
 """The online trigger (paper App. B.2): recovery entry estimated from proprioceptive history.
 
-It keeps the episode's ``obs["state"]`` at each decision point and the chunks executed from them
-(``observe``, called by the ``RecoveryWrapper``), scores the suite's enabled metrics after each
-executed chunk and ORs them: the earliest threshold crossing gives f, the index of the chunk just
+It keeps the episode's ``obs["state"]`` at each decision point and the chunks executed between them
+(``observe``, called by the ``RecoveryWrapper``), scores every calibrated metric after each executed
+chunk and ORs the suite's enabled ones: the earliest threshold crossing gives f, the index of the chunk just
 executed (as the delayed trigger's). It reads ``info["task_id"]`` (which task's calibrated banks
 apply) and nothing else of ``info``: never the failure or the recovery entry. Nothing is updated
 online; the wrapper enters recovery once (no re-trigger), so a crossing before an injection spends
@@ -73,19 +73,23 @@ class OnlineTrigger:
         self.task: int | None = None
         self.log: dict[int, dict[str, float]] = {}
 
-    def observe(self, t: int, chunk: np.ndarray, obs: Any, info: dict[str, Any]) -> None:
+    def observe(self, t: int, chunk: np.ndarray | None, obs: Any, info: dict[str, Any]) -> None:
         if "state" not in obs:
             raise ValueError(
                 "the online trigger needs obs['state'] (make the env with obs_mode 'state' or 'rgb+state')"
             )
-        if t != len(self.chunks) + 1:
-            raise ValueError(f"observe(t={t}) after {len(self.chunks)} observed chunks: chunks must come in order")
+        if t != (len(self.chunks) + 1 if self.states else 0) or (t == 0) != (chunk is None):
+            raise ValueError(
+                f"observe(t={t}) after {len(self.chunks)} observed chunks: the first observation comes as t = 0 "
+                "(no chunk), then each executed chunk in order"
+            )
         self.task = int(info["task_id"]) if info.get("task_id") is not None else self.task
         self.states.append(np.asarray(obs["state"], np.float64).copy())
+        if chunk is None:
+            return
         self.chunks.append(np.asarray(chunk, np.float64).copy())
-        k = len(self.chunks) - 1  # obs is chunk k's result: log its scores even after the trigger fired
-        if self.cal is not None and k >= 1 and k not in self.log:
-            self.log[k] = self._scores(self.states, self.chunks[:k])
+        if self.cal is not None:  # every chunk's scores, also after the trigger fired (the detector's sweep)
+            self.log[t] = self._scores()
 
     def index(self, t: int, obs: Any, info: dict[str, Any]) -> int | None:
         if self.cal is None:
@@ -100,18 +104,14 @@ class OnlineTrigger:
                 f"index(t={t}) with {k} observed chunks: the wrapper must show the trigger every executed chunk "
                 "(RecoveryWrapper does; a custom loop calls trigger.observe)"
             )
-        scores = self.scores(obs)
-        self.log.setdefault(k, scores)
+        scores = self.log[k]
         crossed = any(scores[m] > self.cal.thresholds[m] for m in self.enabled)
         return k if crossed else None
 
-    def scores(self, obs: Any) -> dict[str, float]:
-        """Every calibrated metric's score after the last observed chunk, whose result is ``obs``."""
-        return self._scores([*self.states, np.asarray(obs["state"], np.float64)], self.chunks)
-
-    def _scores(self, states: list[np.ndarray], chunks: list[np.ndarray]) -> dict[str, float]:
+    def _scores(self) -> dict[str, float]:
+        """Every calibrated metric's score after the last observed chunk."""
         assert self.cal is not None and self.task is not None
-        traj = Trajectory(self.task, np.stack(states), np.stack(chunks))
+        traj = Trajectory(self.task, np.stack(self.states), np.stack(self.chunks))
         return {
             m: float(met.scores(self.cal.params[m], traj, start=traj.n_chunks - 1)[0])
             for m, met in self.metrics.items()

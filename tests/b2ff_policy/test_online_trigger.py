@@ -12,7 +12,7 @@ from b2ff_policy.online.calibration import CalibrationConfig, calibrate_suite, l
 from b2ff_policy.online.metrics import ENABLED, METRICS, Trajectory
 from b2ff_policy.policies import fingerprint
 from b2ff_policy.recovery import RecoveryWrapper
-from b2ff_policy.rollout import run_episode
+from b2ff_policy.rollout import EpisodeHooks, run_episode
 from b2ff_policy.rules import make_rule
 from b2ff_policy.triggers import Forks, ObservesExecution, ReportsValues, make_trigger
 
@@ -131,10 +131,12 @@ def bound_trigger(tmp_path, policy, **kw):
 
 
 def feed(trig, traj: Trajectory, upto: int, info: dict) -> list[int | None]:
-    """observe chunks 1..upto as the wrapper does; index before each next decision point."""
+    """observe the first observation, then chunks 1..upto with their results, as the wrapper does; index
+    before each next decision point."""
     out = []
+    trig.observe(0, None, {"state": traj.states[0]}, info)
     for k in range(upto):
-        trig.observe(k + 1, traj.chunks[k], {"state": traj.states[k]}, info)
+        trig.observe(k + 1, traj.chunks[k], {"state": traj.states[k + 1]}, info)
         out.append(trig.index(k + 2, {"state": traj.states[k + 1]}, info))
     return out
 
@@ -165,14 +167,16 @@ def test_online_trigger_fork_is_exact(tmp_path):
     twin = trig.fork()
     a = [trig.index(9, {"state": traj.states[8]}, {"task_id": 0})]
     b = [twin.index(9, {"state": traj.states[8]}, {"task_id": 0})]
-    for k in range(8, T):
+    for k in range(8, T - 1):
         for t, out in ((trig, a), (twin, b)):
-            t.observe(k + 1, traj.chunks[k], {"state": traj.states[k]}, {"task_id": 0})
+            t.observe(k + 1, traj.chunks[k], {"state": traj.states[k + 1]}, {"task_id": 0})
             out.append(t.index(k + 2, {"state": traj.states[k + 1]}, {"task_id": 0}))
     assert a == b and trig.values() == twin.values() and any(x is not None for x in a)
     lone = trig.fork()
-    lone.observe(T + 1, traj.chunks[-1], {"state": traj.states[-1]}, {"task_id": 0})
-    assert len(trig.chunks) == T and len(lone.chunks) == T + 1  # the fork's history is its own
+    lone.observe(T, traj.chunks[-1], {"state": traj.states[-1]}, {"task_id": 0})
+    assert len(trig.chunks) == T - 1 and len(lone.chunks) == T  # the fork's history is its own
+    with pytest.raises(ValueError, match="in order"):
+        trig.observe(T + 3, traj.chunks[-1], {"state": traj.states[-1]}, {"task_id": 0})
 
 
 def test_bind_names_the_fix(tmp_path):
@@ -206,10 +210,10 @@ class Recorder:
         self.seen = []
 
     def observe(self, t, chunk, obs, info) -> None:
-        self.seen.append((t, np.asarray(chunk).copy()))
+        self.seen.append((t, None if chunk is None else np.asarray(chunk).copy(), obs["state"].copy()))
 
     def index(self, t, obs, info):
-        assert len(self.seen) == t - 1
+        assert len(self.seen) == t and self.seen[-1][0] == t - 1
         return None
 
     def fork(self):
@@ -231,11 +235,18 @@ def test_the_wrapper_shows_the_trigger_each_executed_chunk_after_noise():
         ran.append(b.copy())
         return b
 
-    run_episode(env, w, obs, info, noise=noise)
-    w._show_trigger()  # the last chunk's, which no later decision point showed
-    assert [t for t, _ in rec.seen] == list(range(1, len(ran) + 1))
-    for (_, seen), executed in zip(rec.seen, ran, strict=True):
-        np.testing.assert_array_equal(seen, executed)
+    states = [obs["state"].copy()]
+
+    class Keep(EpisodeHooks):
+        def on_decision(self, obs, info):
+            states.append(obs["state"].copy())
+
+    run_episode(env, w, obs, info, noise=noise, hooks=Keep())
+    assert [t for t, _, _ in rec.seen] == list(range(len(ran) + 1))  # the first observation, then every chunk
+    for (_, seen, _), executed in zip(rec.seen[1:], ran, strict=True):
+        np.testing.assert_array_equal(seen, executed)  # the chunk the env ran, the last one included
+    for (_, _, state), result in zip(rec.seen, states, strict=True):
+        np.testing.assert_array_equal(state, result)  # with what it led to
     twin = w.fork(make_rule("no-fix"))
     assert twin.trigger is not rec and twin.trigger.seen == rec.seen
 

@@ -1,0 +1,46 @@
+"""The shipped online-trigger calibration on real MuJoCo: it binds the reference policy of every shipped
+suite, and on a real injected episode the trigger fires after the injection (ci_slow)."""
+
+from __future__ import annotations
+
+import pytest
+
+pytest.importorskip("torch")
+
+from b2ff_gym.instances import load_instances  # noqa: E402
+from b2ff_policy.harness import EvalConfig, run_instance  # noqa: E402
+from b2ff_policy.leaderboard import balanced  # noqa: E402
+from b2ff_policy.online.calibration import SHIPPED, load  # noqa: E402
+from b2ff_policy.policies import fingerprint, make_policy  # noqa: E402
+from b2ff_policy.protocol import env_kwargs  # noqa: E402
+from b2ff_policy.reference.policy import CHECKPOINTS  # noqa: E402
+from b2ff_policy.triggers import make_trigger  # noqa: E402
+
+SUITES = sorted(p.name for p in CHECKPOINTS.iterdir() if (p / "config.json").exists())
+
+
+@pytest.mark.parametrize("suite", SUITES)
+def test_the_shipped_calibration_binds_the_shipped_policy(suite):
+    policy = make_policy("reference", suite)
+    cal = load(SHIPPED, suite)
+    assert cal.meta["policy_sha"] == fingerprint(policy)["sha"]
+    assert cal.meta["placement_seeds"][0] == 300_000 and cal.meta["successful"] >= 2 * len(cal.meta["tasks"])
+    trig = make_trigger("online", policy=policy, suite=suite)
+    assert trig.enabled == cal.enabled and all(t > 0 for t in cal.thresholds.values())
+
+
+@pytest.mark.slow
+@pytest.mark.ci_slow
+def test_the_online_trigger_fires_after_a_real_injection(cached_env):
+    """The first gripper push of the Object test split (balanced order): the online trigger (TJ | GP | DL)
+    stays quiet before the injection and fires at or after its chunk; the rows log every metric."""
+    policy = make_policy("reference", "Object")
+    inst = next(i for i in balanced(load_instances("Object", "test"), 0) if i["failure"]["type"] == "gripper_xy")
+    env = cached_env("B2FFLibero-Object-Inject-v0", **env_kwargs(policy))
+    (row,) = run_instance(env.unwrapped, policy, inst, EvalConfig(rules=("no-fix",), trigger="online"))
+    assert row["injected"] and row["trigger"] == "online" and row["trigger_sha"]
+    entry, f = row["recovery_entry"], row["f"]
+    assert f is not None and entry <= f <= entry + 3, (entry, f)
+    ks = [v["k"] for v in row["trigger_values"]]
+    assert ks == list(range(1, len(ks) + 1)) and len(ks) > f
+    assert {"tj", "gp", "dl", "tasktop4", "consistency", "knn-state"} <= set(row["trigger_values"][0])
