@@ -44,3 +44,21 @@ def test_the_online_trigger_fires_after_a_real_injection(cached_env):
     ks = [v["k"] for v in row["trigger_values"]]
     assert ks == list(range(1, len(ks) + 1)) and len(ks) > f
     assert {"tj", "gp", "dl", "tasktop4", "consistency", "knn-state"} <= set(row["trigger_values"][0])
+
+
+@pytest.mark.slow
+@pytest.mark.ci_slow
+def test_a_standard_episode_runs_every_rule_and_the_online_trigger_branches_from_its_first_firing(cached_env):
+    """``--split standard``: no failure is injected; with the online trigger every rule's episode is the
+    nominal one up to the first firing (none: the nominal episode itself)."""
+    policy = make_policy("reference", "Object")
+    inst = next(i for i in load_instances("Object", "standard") if i["task_id"] == 2 and i["init_state_id"] == 0)
+    env = cached_env("B2FFLibero-Object-Inject-v0", **env_kwargs(policy))
+    rows = run_instance(env.unwrapped, policy, inst, EvalConfig(rules=("no-fix", "b2ff"), trigger="online"))
+    nofix, b2ff = rows
+    assert not nofix["injected"] and nofix["type"] == "none" and nofix["recovery_entry"] is None
+    assert nofix["f"] == b2ff["f"]  # one shared prefix up to the first firing
+    if b2ff["f"] is None:
+        assert b2ff["modes"] == nofix["modes"] and b2ff["success"] == nofix["success"]
+    else:
+        assert b2ff["modes"][: b2ff["f"]] == nofix["modes"][: b2ff["f"]] and "a" in b2ff["modes"]
