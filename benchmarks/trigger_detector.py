@@ -104,7 +104,7 @@ def main(args: Args) -> None:
     n_nom = ", ".join(f"{s} {result[s]['nominal']}" for s in suites)
     md = "\n".join(
         [
-            f"Calibration `{where}` ({calibration_sha(where)}); policy `{args.policy}`. Injected `test` episodes "
+            f"Calibration `{_shown(where)}` ({calibration_sha(where)}); policy `{args.policy}`. Injected `test` episodes "
             f"(no-fix continuation, draw 0): {n_inj}; nominal episodes from the standard init states: {n_nom}.",
             "",
             *lines,
@@ -123,6 +123,15 @@ def main(args: Args) -> None:
 
         shutil.copy(png, RESULTS / "trigger_detector_roc.png")
         print(f"wrote {RESULTS / 'trigger_detector_roc.png'}")
+
+
+def _shown(path: Path) -> str:
+    """A path inside the repository relative to it (the shipped calibration), any other as it is."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        return str(path.resolve().relative_to(root))
+    except ValueError:
+        return str(path)
 
 
 def _plot(result: dict, path: Path) -> Path:
