@@ -13,12 +13,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import tyro
+from _board_run import run_board  # benchmarks/_board_run.py
 from _publish import show  # benchmarks/_publish.py
 
 
@@ -66,11 +65,11 @@ def main(args: Args) -> None:
         run = args.out / name
         rules = ("b2ff", "oracle") if len(labels) == 2 else ("b2ff",)
         if args.run:
-            cmd = [sys.executable, "-m", "b2ff_policy.cli", "leaderboard", "--suites", args.suite, "--split", "test"]
-            cmd += ["--n", str(args.n), "--rules", *rules, *flags, "--qualitative", "0"]
-            cmd += ["--workers", str(args.workers), "--out", str(run)]
-            print("+", " ".join(cmd), flush=True)
-            subprocess.run(cmd, check=True)
+            run_board(
+                ["--suites", args.suite, "--split", "test", "--n", str(args.n), "--rules", *rules, *flags],
+                run,
+                workers=args.workers,
+            )
         got = [_rate(run, lab) for lab in labels]
         cells = [f"{100 * r:.1f}" if r == r else "-" for r, _ in got] + (["-"] if len(got) == 1 else [])
         rows.append(f"| {what} | {' | '.join(cells)} | {got[0][1]} |")

@@ -23,13 +23,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import tyro
+from _board_run import run_board  # benchmarks/_board_run.py
 from _publish import show  # benchmarks/_publish.py
 
 FIXED = ("fixed-previous", "fixed-current", "fixed-near")
@@ -53,13 +52,10 @@ class Args:
 
 
 def _board(args: Args, split: str, n: int, rules: tuple[str, ...], out: Path, draws: int) -> None:
-    cmd = [sys.executable, "-m", "b2ff_policy.cli", "leaderboard", "--split", split, "--n", str(n)]
-    cmd += ["--suites", *args.suites, "--policy", args.policy, "--rules", *rules, "--trigger", "online"]
-    cmd += ["--draws", str(draws), "--qualitative", "0", "--workers", str(args.workers), "--out", str(out)]
-    if args.calibration:
-        cmd += ["--trigger-calibration", args.calibration]
-    print("+", " ".join(cmd), flush=True)
-    subprocess.run(cmd, check=True)
+    flags = ["--split", split, "--n", str(n), "--suites", *args.suites, "--policy", args.policy, "--rules", *rules]
+    run_board(
+        [*flags, "--trigger", "online", "--draws", str(draws)], out, workers=args.workers, calibration=args.calibration
+    )
 
 
 def per_instance(run: Path) -> dict[tuple[str, str], dict[str, float]]:

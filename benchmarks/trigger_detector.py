@@ -18,12 +18,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import tyro
+from _board_run import run_board  # benchmarks/_board_run.py
 from _publish import RESULTS, show  # benchmarks/_publish.py
 
 ROLE = "no-fix@online"
@@ -45,13 +44,10 @@ class Args:
 
 
 def _board(args: Args, split: str, n: int, out: Path) -> None:
-    cmd = [sys.executable, "-m", "b2ff_policy.cli", "leaderboard", "--split", split, "--n", str(n)]
-    cmd += ["--suites", *args.suites, "--policy", args.policy, "--rules", "no-fix", "--trigger", "online"]
-    cmd += ["--qualitative", "0", "--workers", str(args.workers), "--out", str(out)]
-    if args.calibration:
-        cmd += ["--trigger-calibration", args.calibration]
-    print("+", " ".join(cmd), flush=True)
-    subprocess.run(cmd, check=True)
+    flags = ["--split", split, "--n", str(n), "--suites", *args.suites, "--policy", args.policy]
+    run_board(
+        [*flags, "--rules", "no-fix", "--trigger", "online"], out, workers=args.workers, calibration=args.calibration
+    )
 
 
 def _rows(run: Path, suite: str, injected: bool) -> list[dict]:
@@ -104,8 +100,8 @@ def main(args: Args) -> None:
     n_nom = ", ".join(f"{s} {result[s]['nominal']}" for s in suites)
     md = "\n".join(
         [
-            f"Calibration `{_shown(where)}` ({calibration_sha(where)}); policy `{args.policy}`. Injected `test` episodes "
-            f"(no-fix continuation, draw 0): {n_inj}; nominal episodes from the standard init states: {n_nom}.",
+            f"Calibration `{_shown(where)}` ({calibration_sha(where)}); policy `{args.policy}`. Injected `test` "
+            f"episodes (no-fix continuation, draw 0): {n_inj}; nominal episodes from the standard init states: {n_nom}.",
             "",
             *lines,
             "",
