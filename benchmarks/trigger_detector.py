@@ -101,7 +101,7 @@ def main(args: Args) -> None:
     md = "\n".join(
         [
             f"Calibration `{_shown(where)}` ({calibration_sha(where)}); policy `{args.policy}`. Injected `test` "
-            f"episodes (no-fix continuation, draw 0): {n_inj}; nominal episodes from the standard init states: {n_nom}.",
+            f"episodes (no-fix continuation, draw 0): {n_inj}; nominal episodes (standard init states): {n_nom}.",
             "",
             *lines,
             "",
