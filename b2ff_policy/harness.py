@@ -182,12 +182,13 @@ def _row(instance: dict[str, Any], rule: str, seed: int, run: _Run, draw: int = 
             "trigger_sha": getattr(trig, "calibration_sha", None),
             "trigger_values": trig.values(),
         }
+    ftype, fbin = failure_of(instance)
     return {
         "instance": instance["id"],
         "suite": instance["suite"],
         "task_id": instance["task_id"],
-        "type": failure_of(instance)[0],
-        "bin": failure_of(instance)[1],
+        "type": ftype,
+        "bin": fbin,
         "rule": rule,
         "seed": seed,
         "draw": draw,

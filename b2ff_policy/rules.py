@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from b2ff_policy.protocol import JittersMilestones, Milestone, Observation
-from b2ff_policy.registry import bind, create
+from b2ff_policy.registry import bind, create, factory_options
 from b2ff_policy.selection import RecoveryContext, Selection, SelectionRule
 from b2ff_policy.selector.rule import B2FFAbstain, B2FFSelector
 
@@ -196,10 +196,7 @@ RULES: dict[str, Any] = {
 def rule_options(name: str, **available: Any) -> dict[str, Any]:
     """The run options (e.g. ``selector``) that rule ``name``'s factory takes, among ``available``
     (None values left out): the harness passes each rule only what it declares."""
-    import inspect
-
-    params = inspect.signature(RULES[name]).parameters if name in RULES else {}
-    return {k: v for k, v in available.items() if k in params and v is not None}
+    return factory_options(RULES, name, **available)
 
 
 def is_deployable(name: str) -> bool:

@@ -14,7 +14,7 @@ from typing import Any, Protocol, runtime_checkable
 
 from b2ff_policy.online.trigger import OnlineTrigger
 from b2ff_policy.protocol import ActionChunk, Observation
-from b2ff_policy.registry import bind, create
+from b2ff_policy.registry import bind, create, factory_options
 
 
 class Trigger(Protocol):
@@ -110,10 +110,7 @@ def parse_rule_label(label: str) -> tuple[str, str]:
 def trigger_options(name: str, **available: Any) -> dict[str, Any]:
     """The run options (e.g. ``calibration``) that trigger ``name`` takes, among ``available`` (None values
     left out): the harness passes each trigger only what it declares."""
-    import inspect
-
-    params = inspect.signature(TRIGGERS[name]).parameters if name in TRIGGERS else {}
-    return {k: v for k, v in available.items() if k in params and v is not None}
+    return factory_options(TRIGGERS, name, **available)
 
 
 def make_trigger(name: str, *, policy: Any = None, suite: str | None = None, **kwargs: Any) -> Trigger:

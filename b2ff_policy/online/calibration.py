@@ -137,14 +137,10 @@ def save(cals: list[SuiteCalibration], out: str | Path, config: CalibrationConfi
 
 
 def calibration_sha(path: str | Path) -> str:
-    """16 hex digits over a calibration dir's config.json and weights."""
-    import hashlib
+    """16 hex digits over a calibration dir's config.json and weights (the checkpoints' own fingerprint)."""
+    from b2ff_policy.reference.policy import checkpoint_fingerprint
 
-    h = hashlib.sha256()
-    for name in ("config.json", "model.safetensors"):
-        if (Path(path) / name).exists():
-            h.update((Path(path) / name).read_bytes())
-    return h.hexdigest()[:16]
+    return checkpoint_fingerprint(path)
 
 
 def load(path: str | Path, suite: str) -> SuiteCalibration:
