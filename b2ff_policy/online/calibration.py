@@ -136,6 +136,57 @@ def save(cals: list[SuiteCalibration], out: str | Path, config: CalibrationConfi
     return out
 
 
+def thresholds_from_maxima(maxima: dict[str, Any], quantile: float, margin: float) -> dict[str, float]:
+    """Per metric, the ``quantile`` of its per-trajectory maxima times ``margin`` (how ``calibrate_suite``
+    sets thresholds; with the stored out-of-fold maxima, a new setting needs no new rollouts)."""
+    CalibrationConfig(quantile=quantile, margin=margin).validate()
+    return {m: float(np.quantile(np.asarray(v, np.float64), quantile)) * margin for m, v in maxima.items()}
+
+
+def heldout_false_share(
+    maxima: dict[str, Any], enabled: tuple[str, ...], quantile: float, margin: float, folds: int = 2
+) -> float:
+    """Share of calibration trajectories on which the OR of ``enabled`` would fire at thresholds set without
+    them: the trajectories are split in ``folds`` (by index), each fold's thresholds come from the others'
+    out-of-fold maxima. A nominal false-trigger estimate on held-out calibration placements (the metric
+    models are already out of fold; this holds the threshold out too), never on standard inits or test."""
+    mx = {m: np.asarray(maxima[m], np.float64) for m in enabled}
+    n = len(next(iter(mx.values()))) if mx else 0
+    if n < folds:
+        raise ValueError(f"{n} calibration trajectories: need at least {folds}")
+    fold = np.arange(n) % folds
+    fired = 0
+    for f in range(folds):
+        th = thresholds_from_maxima({m: v[fold != f] for m, v in mx.items()}, quantile, margin)
+        hit = np.zeros(n, bool)
+        for m, v in mx.items():
+            hit |= v > th[m]  # the OR fires on a trajectory iff some metric's max crosses (trigger: score > tau)
+        fired += int(hit[fold == f].sum())
+    return fired / n
+
+
+def rethreshold(src: str | Path, out: str | Path, settings: dict[str, tuple[float, float]], why: str) -> Path:
+    """A copy of calibration ``src`` at ``out`` whose suites in ``settings`` (suite -> (quantile, margin))
+    get thresholds from their stored out-of-fold maxima; the models are unchanged. ``why`` (how the
+    setting was chosen) goes into the lineage."""
+    import shutil
+
+    src, out = Path(src), Path(out)
+    meta = json.loads((src / "config.json").read_text())
+    for suite, (q, m) in settings.items():
+        if suite not in meta["suites"]:
+            raise ValueError(f"the trigger calibration at {src} has no {suite}")
+        s = meta["suites"][suite]
+        s["thresholds"] = thresholds_from_maxima(s["out_of_fold_max"], q, m)
+        s["config"] = {**s["config"], "quantile": q, "margin": m}
+        s["rethresholded"] = {"from": calibration_sha(src), "why": why}
+    out.mkdir(parents=True, exist_ok=True)
+    if src.resolve() != out.resolve():
+        shutil.copy(src / "model.safetensors", out / "model.safetensors")
+    (out / "config.json").write_text(json.dumps(meta, indent=1) + "\n")
+    return out
+
+
 def calibration_sha(path: str | Path) -> str:
     """16 hex digits over a calibration dir's config.json and weights (the checkpoints' own fingerprint)."""
     from b2ff_policy.reference.policy import checkpoint_fingerprint

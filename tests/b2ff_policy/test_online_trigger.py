@@ -124,6 +124,30 @@ def test_calibration_round_trips_and_keeps_other_suites(tmp_path, suite_cal):
         load(tmp_path / "nowhere", "Object")
 
 
+def test_held_out_false_share_and_rethreshold(tmp_path, suite_cal):
+    # two metrics, 4 trajectories: index parity folds {0, 2} and {1, 3}
+    mx = {"a": [1.0, 2.0, 3.0, 4.0], "b": [0.0, 0.0, 0.0, 10.0]}
+    assert cal_mod.thresholds_from_maxima(mx, 1.0, 2.0) == {"a": 8.0, "b": 20.0}
+    # fold 0's thresholds (from 1, 3): a 4, b 10 -> traj 0 (1, 0) and 2 (3, 0) do not fire; fold 1's (from
+    # 0, 2): a 3, b 0 -> traj 1 (a 2: no; b 0: no) no, traj 3 (a 4 > 3) fires
+    assert cal_mod.heldout_false_share(mx, ("a", "b"), 1.0, 1.0) == 0.25
+    assert cal_mod.heldout_false_share(mx, ("a",), 1.0, 0.5) == 0.75  # fold 0 at a 2: traj 2; fold 1 at 1.5: 1, 3
+    with pytest.raises(ValueError, match="margin"):
+        cal_mod.heldout_false_share(mx, ("a",), 1.0, 0.0)
+    src = save([suite_cal], tmp_path / "src", CalibrationConfig())
+    out = cal_mod.rethreshold(src, tmp_path / "out", {"Object": (1.0, 3.0)}, "a test")
+    back, orig = load(out, "Object"), load(src, "Object")
+    for m, t in orig.thresholds.items():  # calibrated at margin 1.5: now twice that (the maxima are rounded)
+        assert back.thresholds[m] == pytest.approx(2.0 * t, rel=1e-5)
+    for m, arrays in orig.params.items():
+        for k, v in arrays.items():
+            np.testing.assert_array_equal(back.params[m][k], v)
+    assert back.meta["rethresholded"]["why"] == "a test" and back.meta["config"]["margin"] == 3.0
+    assert cal_mod.calibration_sha(out) != cal_mod.calibration_sha(src)
+    with pytest.raises(ValueError, match="has no Long"):
+        cal_mod.rethreshold(src, tmp_path / "x", {"Long": (1.0, 1.0)}, "")
+
+
 def bound_trigger(tmp_path, policy, **kw):
     cal = calibrate_suite("Object", NOMINAL, CalibrationConfig(margin=1.5), {"policy_sha": fingerprint(policy)["sha"]})
     save([cal], tmp_path, CalibrationConfig(margin=1.5))
