@@ -256,3 +256,36 @@ def test_translation_augmentation_moves_world_xy_only(tmp_path):
         assert np.abs(others).max() < 1e-6  # z, rotations, object - eef offsets, padded slots unchanged
     with pytest.raises(ValueError, match="shift_xy must be"):
         TrainConfig(shift_xy=-1.0).resolved()
+
+
+def test_lookahead_aims_the_action_head_further_along_the_familiar_future(tmp_path):
+    from b2ff_policy.policies import fingerprint, make_policy
+    from b2ff_policy.protocol import Milestone
+
+    _fake_suite_file(tmp_path / "Object.hdf5")
+    k1 = train_policy(TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "k1"))
+    k3 = train_policy(TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "k3", hindsight_k=3))
+    with pytest.raises(ValueError, match="hindsight-k 2"):
+        make_policy("reference,lookahead=2", "Object", checkpoint=str(k1))
+    _, _, instr = suite_layout("Object")
+    s = np.zeros(16, np.float32)
+    s[:3], s[6] = [0.05, 0.0, 1.0], 1.0
+    o = np.zeros(49, np.float32)
+    o[:3] = [0.2, 0.1, 0.9]
+    obs = {"state": s, "object_state": o}
+    base = make_policy("reference", "Object", checkpoint=str(k3))
+    one = make_policy("reference,lookahead=1", "Object", checkpoint=str(k3))
+    three = make_policy("reference,lookahead=3", "Object", checkpoint=str(k3))
+    assert type(one) is type(base) and fingerprint(one) == fingerprint(base)  # S = 1 is the plain policy
+    assert fingerprint(three)["sha"] != fingerprint(base)["sha"] and fingerprint(three)["lookahead"] == 3
+    moved = {"state": s + np.float32(0.05) * (np.arange(16) == 0), "object_state": o}
+    check_foresight_policy(three, [obs, moved], instr[0])
+    for p in (base, three):
+        p.reset(instr[0])
+    v = base.imagine(base.milestone_from_obs(obs))
+    g = base.imagine(base.imagine(v))  # two chunks beyond the subgoal
+    np.testing.assert_array_equal(three.act(obs, v), base.act(obs, g))  # a held milestone: aims beyond it
+    mv, chunk = three.predict(obs)
+    assert mv.equals(Milestone(payload=v.payload))  # the milestone (and so the bank) is unchanged
+    np.testing.assert_array_equal(chunk, base.act(obs, g))
+    assert three.imagine(v).equals(base.imagine(v))
