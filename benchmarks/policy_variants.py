@@ -14,7 +14,9 @@ The decision (per suite): a variant passes when its nominal success and its no-f
 least the shipped policy's minus 2 points; of those, the one with the largest ceiling above no-fix ships.
 Variants are trained only from demos and imitation augmentations (``b2ff train-policy``, ``--init`` to
 fine-tune): choosing among them by recovery rollouts selects a policy, it trains none. Writes
-``--out/<name>/`` per variant; ``--publish`` appends the table to ``benchmarks/results/policy_variants.md``.
+``--out/<name>/`` per variant. ``--no-run`` reads the label dirs as they are: with ``--common`` (the default)
+every variant is scored on the instances all of them have labels for, so runs in progress compare paired.
+``--publish`` appends the table to ``benchmarks/results/policy_variants.md``.
 """
 
 from __future__ import annotations
@@ -48,6 +50,10 @@ class Args:
     # benchmarks/results/policy_success.md): used instead of running it, and the table says so
     nominal_known: tuple[str, ...] = ()
     nominal: bool = True  # --no-nominal: the labels only (the table then says the floors are unknown)
+    run: bool = True  # --no-run: read the variants' label dirs (and nominal files) as they are
+    # every variant's ceiling over the instances all of them have labels for (paired; --no-common: each
+    # over all of its own)
+    common: bool = True
     publish: bool = False  # append to benchmarks/results/policy_variants.md
 
 
@@ -66,23 +72,30 @@ def _run(cmd: list[str]) -> None:
     subprocess.run(cmd, check=True)
 
 
-def measure(args: Args, name: str, spec: str, labels: Path | None, known: float | None) -> dict:
+def collect(args: Args, name: str, spec: str, labels: Path | None, known: float | None) -> None:
+    """Run (or finish: both commands resume) a variant's labels and, unless given, its nominal success."""
     d = args.out / name
-    lab = labels or d / "labels"
     _run(
         [sys.executable, "-m", "b2ff_policy.cli", "collect-labels", "--suites", args.suite, "--policy", spec]
-        + ["--n", str(args.n), "--draws", str(args.draws), "--workers", str(args.workers), "--out", str(lab)]
+        + ["--n", str(args.n), "--draws", str(args.draws), "--workers", str(args.workers)]
+        + ["--out", str(labels or d / "labels")]
     )
-    ceil = suite_ceiling(lab, args.suite, args.n)
-    union = ceil["C_f+no-fix"]
-    episodes: int | None = None  # given, not run here
     if known is None and args.nominal:
-        nominal = d / "nominal.jsonl"
         _run(
             [sys.executable, str(HERE / "policy_success.py"), "--suites", args.suite, "--policy", spec]
-            + ["--n-init", str(args.n_init), "--workers", str(args.workers), "--out", str(nominal)]
+            + ["--n-init", str(args.n_init), "--workers", str(args.workers), "--out", str(d / "nominal.jsonl")]
             + ["--table", str(d / "nominal.md")]
         )
+
+
+def measure(args: Args, name: str, spec: str, labels: Path | None, known: float | None, only: set[str] | None) -> dict:
+    """A variant's row from its label dir (over the instances ``only``, if given) and nominal file."""
+    d = args.out / name
+    ceil = suite_ceiling(labels or d / "labels", args.suite, args.n, only)
+    union = ceil["C_f+no-fix"]
+    episodes: int | None = None  # given, or not run
+    nominal = d / "nominal.jsonl"
+    if known is None and nominal.exists():
         rows = [json.loads(x) for x in nominal.read_text().splitlines() if x.strip()]
         known = sum(bool(r["success"]) for r in rows) / max(1, len(rows))
         episodes = len(rows)
@@ -101,21 +114,33 @@ def measure(args: Args, name: str, spec: str, labels: Path | None, known: float 
     }
 
 
-def suite_ceiling(lab: Path, suite: str, n: int) -> dict:
-    """The ceiling row of ``suite`` over the board's first ``n`` train instances only (a reused label dir
-    may hold more, with fewer draws)."""
+def label_samples(lab: Path, suite: str, n: int) -> list[dict]:
+    """The label samples of ``suite`` among the board's first ``n`` train instances (a reused label dir
+    may hold more, with fewer draws); none if the run has written none yet."""
     from b2ff_gym.instances import load_instances
     from b2ff_policy.leaderboard import balanced
     from b2ff_policy.oracle_data import load_oracle_dataset
+
+    path = lab / f"oracle_{suite}_train.hdf5"
+    if not path.exists():
+        return []
+    ids = {i["id"] for i in balanced(load_instances(suite, "train"), n)}
+    return [x for x in load_oracle_dataset(path) if _instance(x) in ids]
+
+
+def _instance(sample: dict) -> str:
+    return str(sample["attrs"].get("source_instance", sample["attrs"].get("instance")))
+
+
+def suite_ceiling(lab: Path, suite: str, n: int, only: set[str] | None = None) -> dict:
+    """The ceiling row of ``suite`` over the first ``n`` train instances (and within ``only``, if given)."""
     from b2ff_policy.selector.ceiling import context_tables, suite_ceilings
 
-    ids = {i["id"] for i in balanced(load_instances(suite, "train"), n)}
-    samples = [
-        x
-        for x in load_oracle_dataset(lab / f"oracle_{suite}_train.hdf5")
-        if str(x["attrs"].get("source_instance", x["attrs"].get("instance"))) in ids
-    ]
-    return suite_ceilings(context_tables(samples))[suite]
+    samples = [x for x in label_samples(lab, suite, n) if only is None or _instance(x) in only]
+    found = suite_ceilings(context_tables(samples))
+    if suite not in found:
+        raise SystemExit(f"{lab}: no {suite} label contexts with >= 2 draws yet (run it, or wait for it)")
+    return found[suite]
 
 
 def decide(results: list[dict]) -> tuple[list[dict], str | None]:
@@ -131,22 +156,24 @@ def decide(results: list[dict]) -> tuple[list[dict], str | None]:
     return results, None if best is None else best["variant"]
 
 
-def _markdown(args: Args, results: list[dict], best: str | None) -> str:
+def _markdown(args: Args, results: list[dict], best: str | None, only: set[str] | None) -> str:
     p = lambda x: f"{100 * x:.1f}"  # noqa: E731
+    over = f"the {len(only)} of them labelled by every variant" if only is not None else "each variant's own"
     lines = [
         f"- suite {args.suite}; nominal on {args.n_init} standard inits per task; no-fix, offsets and the "
-        f"leave-one-draw-out ceiling on {args.n} train instances over K = {args.draws} draws",
+        f"leave-one-draw-out ceiling on {args.n} train instances ({over}) over K = {args.draws} draws; "
+        "contexts: instances where the failure was injected",
         "",
-        "| variant | policy | nominal | no-fix | Δ=−1 / 0 / +1 / +2 / +4 | ceiling C_f | ceiling C_f ∪ nf "
-        "| above no-fix | floors |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| variant | policy | nominal | contexts | no-fix | Δ=−1 / 0 / +1 / +2 / +4 | ceiling C_f "
+        "| ceiling C_f ∪ nf | above no-fix | floors |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         offs = " / ".join(p(v) for v in r["offsets"].values())
         lines.append(
             f"| {r['variant']} | `{r['policy']}` | "
             f"{'not run' if r['nominal'] is None else p(r['nominal']) + ('' if r['episodes'] else ' (given)')} | "
-            f"{p(r['no_fix'])} | {offs} | "
+            f"{r['contexts']} | {p(r['no_fix'])} | {offs} | "
             f"{p(r['ceiling_cf'])} | {p(r['ceiling'])} | {100 * r['headroom']:+.1f} | "
             f"{'unknown' if r['passes'] is None else 'pass' if r['passes'] else 'fail'} |"
         )
@@ -161,11 +188,20 @@ def main(args: Args) -> None:
     variants = _pairs(args.variants)
     reuse = {k: Path(v) for k, v in _pairs(args.labels_from).items()}
     known = {k: float(v) for k, v in _pairs(args.nominal_known).items()}
-    results = [measure(args, name, spec, reuse.get(name), known.get(name)) for name, spec in variants.items()]
+    if args.run:
+        for name, spec in variants.items():
+            collect(args, name, spec, reuse.get(name), known.get(name))
+    labs = {name: reuse.get(name) or args.out / name / "labels" for name in variants}
+    only = None
+    if args.common:  # the instances every variant has labels for (a run in progress compares paired)
+        have = [{_instance(x) for x in label_samples(lab, args.suite, args.n)} for lab in labs.values()]
+        only = set.intersection(*have) if have else set()
+        print(f"instances labelled by every variant: {len(only)}")
+    results = [measure(args, name, spec, reuse.get(name), known.get(name), only) for name, spec in variants.items()]
     results, best = decide(results)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"variants_{args.suite}.json").write_text(json.dumps(results, indent=1) + "\n")
-    show("policy_variants", _markdown(args, results, best), args.publish)
+    show("policy_variants", _markdown(args, results, best, only), args.publish)
 
 
 if __name__ == "__main__":
