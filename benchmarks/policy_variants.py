@@ -27,6 +27,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import tyro
 from _publish import show  # benchmarks/_publish.py
 
@@ -111,7 +112,40 @@ def measure(args: Args, name: str, spec: str, labels: Path | None, known: float 
         "ceiling": union["ceiling_lodo"],
         "ceiling_cf": ceil["C_f"]["ceiling_lodo"],
         "headroom": union["ceiling_lodo"] - ceil["no_fix"],
+        "per_context": per_context(labels or d / "labels", args.suite, args.n, only),
     }
+
+
+def per_context(lab: Path, suite: str, n: int, only: set[str] | None) -> dict[str, dict[str, float]]:
+    """Per context (instance): its leave-one-draw-out ceilings and no-fix over draws, for paired
+    comparisons between variants."""
+    from b2ff_policy import stats
+    from b2ff_policy.selector.ceiling import context_tables
+
+    samples = [x for x in label_samples(lab, suite, n) if only is None or _instance(x) in only]
+    out = {}
+    for t in context_tables(samples):
+        if t["no_fix"] is None or len(t["cand"]) < 2:
+            continue
+        out[t["instance"]] = {
+            "ceiling_cf": stats.lodo_value(t["cand"]),
+            "ceiling": stats.lodo_value(stats.with_column(t["cand"], t["no_fix"])),
+            "no_fix": float(np.mean(t["no_fix"])),
+        }
+    return out
+
+
+def paired(ref: dict, other: dict, key: str) -> tuple[float, tuple[float, float], int]:
+    """Mean per-context difference other - ref of ``key`` (``headroom``: ceiling - no-fix) over the contexts
+    both have, its 95 % paired bootstrap interval and the number of contexts."""
+    from b2ff_policy.stats import bootstrap_ci
+
+    def val(c: dict) -> float:
+        return c["ceiling"] - c["no_fix"] if key == "headroom" else c[key]
+
+    both = sorted(set(ref) & set(other))
+    d = [val(other[i]) - val(ref[i]) for i in both]
+    return (float(np.mean(d)) if d else float("nan")), bootstrap_ci(d), len(both)
 
 
 def label_samples(lab: Path, suite: str, n: int) -> list[dict]:
@@ -177,6 +211,14 @@ def _markdown(args: Args, results: list[dict], best: str | None, only: set[str] 
             f"{p(r['ceiling_cf'])} | {p(r['ceiling'])} | {100 * r['headroom']:+.1f} | "
             f"{'unknown' if r['passes'] is None else 'pass' if r['passes'] else 'fail'} |"
         )
+    ref = results[0]
+    lines += ["", f"Paired against `{ref['variant']}` (per context, 95 % bootstrap interval over contexts):", ""]
+    for r in results[1:]:
+        cells = []
+        for key, what in (("no_fix", "no-fix"), ("ceiling_cf", "ceiling C_f"), ("headroom", "above no-fix")):
+            m, (lo, hi), k = paired(ref["per_context"], r["per_context"], key)
+            cells.append(f"{what} {100 * m:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]")
+        lines.append(f"- {r['variant']} − {ref['variant']} over {k} contexts: " + "; ".join(cells))
     if any(r["passes"] is None for r in results):
         lines += ["", "No decision: a nominal floor was not measured."]
     else:
