@@ -302,6 +302,10 @@ class DaggerConfig:
     seed: int = 0  # seeds training and the takeover points
     members: int = 1  # train-policy --members: ensemble size of every round's checkpoint
     threads: int = 2  # torch CPU threads for training
+    # train-policy's action-head settings for every round (a variant's own rounds: issue "Raise the ceiling")
+    hindsight_k: int = 1  # goals 1..K chunks ahead
+    goal_noise: float = 0.0  # goal perturbation, in feature spreads
+    action_features: str = "both"  # what the action head reads of (x, v - x)
     out: Path = Path("runs/dagger")  # <out>/<suite>/round_<k>/{policy,takeovers}/
 
     def round_tasks(self, k: int) -> tuple[int, ...]:
@@ -367,6 +371,9 @@ def run_dagger(cfg: DaggerConfig) -> Path:
         seed=cfg.seed,
         members=cfg.members,
         threads=cfg.threads,
+        hindsight_k=cfg.hindsight_k,
+        goal_noise=cfg.goal_noise,
+        action_features=cfg.action_features,
     )
     if cfg.start is not None:
         policy = cfg.start.absolute()

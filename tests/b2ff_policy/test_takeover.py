@@ -155,6 +155,8 @@ def test_dagger_rounds_chain_train_and_takeovers_and_resume(tmp_path, capsys):
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     with pytest.raises(ValueError, match="other settings"):
         run_dagger(dataclasses.replace(cfg, extra_share=(0.25,)))
+    with pytest.raises(ValueError, match="other settings"):  # the action-head settings reach every round
+        run_dagger(dataclasses.replace(cfg, hindsight_k=3))
     with pytest.raises(ValueError, match="comma-separated"):
         run_dagger(dataclasses.replace(cfg, rounds=2, tasks=("1", "x")))
 
