@@ -55,6 +55,7 @@ class Args:
     # every variant's ceiling over the instances all of them have labels for (paired; --no-common: each
     # over all of its own)
     common: bool = True
+    paired_with: str | None = None  # the variant the paired differences compare with (default: the first)
     publish: bool = False  # append to benchmarks/results/policy_variants.md
 
 
@@ -211,9 +212,9 @@ def _markdown(args: Args, results: list[dict], best: str | None, only: set[str] 
             f"{p(r['ceiling_cf'])} | {p(r['ceiling'])} | {100 * r['headroom']:+.1f} | "
             f"{'unknown' if r['passes'] is None else 'pass' if r['passes'] else 'fail'} |"
         )
-    ref = results[0]
+    ref = next((r for r in results if r["variant"] == args.paired_with), results[0])
     lines += ["", f"Paired against `{ref['variant']}` (per context, 95 % bootstrap interval over contexts):", ""]
-    for r in results[1:]:
+    for r in (r for r in results if r is not ref):
         cells = []
         for key, what in (("no_fix", "no-fix"), ("ceiling_cf", "ceiling C_f"), ("headroom", "above no-fix")):
             m, (lo, hi), k = paired(ref["per_context"], r["per_context"], key)
@@ -228,6 +229,8 @@ def _markdown(args: Args, results: list[dict], best: str | None, only: set[str] 
 
 def main(args: Args) -> None:
     variants = _pairs(args.variants)
+    if args.paired_with is not None and args.paired_with not in variants:
+        raise SystemExit(f"--paired-with {args.paired_with}: not one of the variants ({', '.join(variants)})")
     reuse = {k: Path(v) for k, v in _pairs(args.labels_from).items()}
     known = {k: float(v) for k, v in _pairs(args.nominal_known).items()}
     if args.run:
