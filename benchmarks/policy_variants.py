@@ -90,13 +90,18 @@ def collect(args: Args, name: str, spec: str, labels: Path | None, known: float 
         )
 
 
-def measure(args: Args, name: str, spec: str, labels: Path | None, known: float | None, only: set[str] | None) -> dict:
-    """A variant's row from its label dir (over the instances ``only``, if given) and nominal file."""
-    d = args.out / name
-    ceil = suite_ceiling(labels or d / "labels", args.suite, args.n, only)
+def measure(args: Args, name: str, spec: str, samples: list[dict], known: float | None) -> dict:
+    """A variant's row from its label samples and nominal file."""
+    from b2ff_policy.selector.ceiling import context_tables, suite_ceilings
+
+    tables = context_tables(samples)
+    found = suite_ceilings(tables)
+    if args.suite not in found:
+        raise SystemExit(f"{name}: no {args.suite} label contexts with >= 2 draws yet (run it, or wait for it)")
+    ceil = found[args.suite]
     union = ceil["C_f+no-fix"]
     episodes: int | None = None  # given, or not run
-    nominal = d / "nominal.jsonl"
+    nominal = args.out / name / "nominal.jsonl"
     if known is None and nominal.exists():
         rows = [json.loads(x) for x in nominal.read_text().splitlines() if x.strip()]
         known = sum(bool(r["success"]) for r in rows) / max(1, len(rows))
@@ -113,19 +118,17 @@ def measure(args: Args, name: str, spec: str, labels: Path | None, known: float 
         "ceiling": union["ceiling_lodo"],
         "ceiling_cf": ceil["C_f"]["ceiling_lodo"],
         "headroom": union["ceiling_lodo"] - ceil["no_fix"],
-        "per_context": per_context(labels or d / "labels", args.suite, args.n, only),
+        "per_context": per_context(tables),
     }
 
 
-def per_context(lab: Path, suite: str, n: int, only: set[str] | None) -> dict[str, dict[str, float]]:
-    """Per context (instance): its leave-one-draw-out ceilings and no-fix over draws, for paired
-    comparisons between variants."""
+def per_context(tables: list[dict]) -> dict[str, dict[str, float]]:
+    """Per context (instance) of ``context_tables``: its leave-one-draw-out ceilings and no-fix over draws,
+    for paired comparisons between variants."""
     from b2ff_policy import stats
-    from b2ff_policy.selector.ceiling import context_tables
 
-    samples = [x for x in label_samples(lab, suite, n) if only is None or _instance(x) in only]
     out = {}
-    for t in context_tables(samples):
+    for t in tables:
         if t["no_fix"] is None or len(t["cand"]) < 2:
             continue
         out[t["instance"]] = {
@@ -165,17 +168,6 @@ def label_samples(lab: Path, suite: str, n: int) -> list[dict]:
 
 def _instance(sample: dict) -> str:
     return str(sample["attrs"].get("source_instance", sample["attrs"].get("instance")))
-
-
-def suite_ceiling(lab: Path, suite: str, n: int, only: set[str] | None = None) -> dict:
-    """The ceiling row of ``suite`` over the first ``n`` train instances (and within ``only``, if given)."""
-    from b2ff_policy.selector.ceiling import context_tables, suite_ceilings
-
-    samples = [x for x in label_samples(lab, suite, n) if only is None or _instance(x) in only]
-    found = suite_ceilings(context_tables(samples))
-    if suite not in found:
-        raise SystemExit(f"{lab}: no {suite} label contexts with >= 2 draws yet (run it, or wait for it)")
-    return found[suite]
 
 
 def decide(results: list[dict]) -> tuple[list[dict], str | None]:
@@ -237,12 +229,13 @@ def main(args: Args) -> None:
         for name, spec in variants.items():
             collect(args, name, spec, reuse.get(name), known.get(name))
     labs = {name: reuse.get(name) or args.out / name / "labels" for name in variants}
+    samples = {name: label_samples(lab, args.suite, args.n) for name, lab in labs.items()}
     only = None
     if args.common:  # the instances every variant has labels for (a run in progress compares paired)
-        have = [{_instance(x) for x in label_samples(lab, args.suite, args.n)} for lab in labs.values()]
-        only = set.intersection(*have) if have else set()
+        only = set.intersection(*({_instance(x) for x in v} for v in samples.values()))
         print(f"instances labelled by every variant: {len(only)}")
-    results = [measure(args, name, spec, reuse.get(name), known.get(name), only) for name, spec in variants.items()]
+        samples = {k: [x for x in v if _instance(x) in only] for k, v in samples.items()}
+    results = [measure(args, name, spec, samples[name], known.get(name)) for name, spec in variants.items()]
     results, best = decide(results)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"variants_{args.suite}.json").write_text(json.dumps(results, indent=1) + "\n")

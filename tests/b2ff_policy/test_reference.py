@@ -63,6 +63,15 @@ def _fake_suite_file(path, n_tasks=2, demos=3, T=40):
                 k.attrs["instruction"] = instr[t]
 
 
+def _one_obs() -> dict:
+    """One observation of the synthetic Object layout: eef near the start, one object."""
+    s = np.zeros(16, np.float32)
+    s[:3], s[6] = [0.05, 0.0, 1.0], 1.0
+    o = np.zeros(49, np.float32)
+    o[:3] = [0.2, 0.1, 0.9]
+    return {"state": s, "object_state": o}
+
+
 def test_debug_preset_trains_saves_and_loads_exactly(tmp_path):
     from b2ff_policy.reference.policy import ReferencePolicy
 
@@ -148,11 +157,8 @@ def test_ensemble_members_average_and_member_zero_is_the_single_checkpoint(tmp_p
     assert all(torch.equal(w1[n], w3[f"members.0.{n}"]) for n in w1)  # member 0: seed 0, as if alone
     assert not torch.equal(w3["members.0.action.0.weight"], w3["members.1.action.0.weight"])  # other seeds
     _, _, instr = suite_layout("Object")
-    s = np.zeros(16, np.float32)
-    s[:3], s[6] = [0.05, 0.0, 1.0], 1.0
-    o = np.zeros(49, np.float32)
-    o[:3] = [0.2, 0.1, 0.9]
-    obs = {"state": s, "object_state": o}
+    obs = _one_obs()
+    s, o = obs["state"], obs["object_state"]
     ens = ReferencePolicy.load(three)
     check_foresight_policy(ens, [obs, {"state": s * 0.5, "object_state": o}], instr[0])
     ens.reset(instr[0])
@@ -268,11 +274,8 @@ def test_lookahead_aims_the_action_head_further_along_the_familiar_future(tmp_pa
     with pytest.raises(ValueError, match="hindsight-k 2"):
         make_policy("reference,lookahead=2", "Object", checkpoint=str(k1))
     _, _, instr = suite_layout("Object")
-    s = np.zeros(16, np.float32)
-    s[:3], s[6] = [0.05, 0.0, 1.0], 1.0
-    o = np.zeros(49, np.float32)
-    o[:3] = [0.2, 0.1, 0.9]
-    obs = {"state": s, "object_state": o}
+    obs = _one_obs()
+    s, o = obs["state"], obs["object_state"]
     base = make_policy("reference", "Object", checkpoint=str(k3))
     one = make_policy("reference,lookahead=1", "Object", checkpoint=str(k3))
     three = make_policy("reference,lookahead=3", "Object", checkpoint=str(k3))
