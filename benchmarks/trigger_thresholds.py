@@ -28,8 +28,7 @@ from pathlib import Path
 import tyro
 from _board_run import run_board  # benchmarks/_board_run.py
 from _publish import show  # benchmarks/_publish.py
-
-ROLE = "no-fix@online"
+from trigger_detector import _rows  # benchmarks/trigger_detector.py: a board's no-fix@online rows
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,12 +46,6 @@ class Args:
     run: bool = True  # --no-run: no board; with no --train-run, the held-out false shares only
     write: Path | None = None  # write the chosen calibration here
     publish: bool = False
-
-
-def _rows(run: Path, suite: str) -> list[dict]:
-    rows = [json.loads(x) for x in (run / "episodes.jsonl").read_text().splitlines() if x.strip()]
-    keep = [r for r in rows if r["rule"] == ROLE and r["suite"] == suite and int(r.get("draw", 0)) == 0]
-    return [r for r in keep if r["injected"] and not r.get("error")]
 
 
 def train_detection(rows: list[dict], enabled: tuple[str, ...], thresholds: dict[str, float]) -> dict[str, float]:
@@ -96,7 +89,7 @@ def main(args: Args) -> None:
     for s in suites:
         cal = load(where, s)
         mx = cal.meta["out_of_fold_max"]
-        rows = _rows(train, s) if train is not None else []
+        rows = _rows(train, s, injected=True) if train is not None else []
         cells = []
         for q in args.quantiles:
             for m in args.margins:
