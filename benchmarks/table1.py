@@ -48,6 +48,9 @@ class Args:
     test_run: Path | None = None
     standard_run: Path | None = None
     run: bool = True  # --no-run: read the board dirs as they are
+    # also the standard bar over init states >= K only (e.g. those nobody looked at when the trigger was
+    # last changed); 0: none
+    fresh_from: int = 0
     publish: bool = False
 
 
@@ -79,8 +82,8 @@ def _fmt(x: float) -> str:
 
 
 def main(args: Args) -> None:
+    from b2ff_gym.instances import standard_instances
     from b2ff_gym.suites import get_suite, num_tasks
-    from b2ff_policy.stats import bootstrap_ci
 
     suites = [get_suite(s).name for s in args.suites]
     test_run, std_run = args.test_run or args.out / "test", args.standard_run or args.out / "standard"
@@ -114,8 +117,34 @@ def main(args: Args) -> None:
             vals = [_rate(std, s, standard) for s in suites]
             b = [_fmt(x) for x in vals] + [_fmt(avg(vals))]
         lines.append("| " + " | ".join([name, *(_fmt(x) for x in a), _fmt(avg(a)), *b]) + " |")
-    # standard LIBERO: paired difference per episode, one-sided 95 % lower bound
-    bar = ["", "| suite | episodes | policy alone | b2ff (online) | diff | one-sided 95 % lower bound | bar (>= -1) |"]
+    bar = ["", *standard_bar(std, suites)]
+    if args.fresh_from:
+        inits = {i["id"]: i["init_state_id"] for s in suites for i in standard_instances(s)}
+        fresh = {k: {i: v for i, v in d.items() if inits.get(i, -1) >= args.fresh_from} for k, d in std.items()}
+        bar += ["", f"Standard init states {args.fresh_from} and later only:", "", *standard_bar(fresh, suites)]
+    fired = _fired(std_run)
+    md = "\n".join(
+        [
+            f"Failure-injected: `test` instances rated per suite {_count(inj, suites)} (`{test_run}`, each instance's "
+            f"mean over its draws); standard: episodes per suite {_count(std, suites)} (`{std_run}`). Success (%). "
+            f"Online-trigger calibration of the rows: failure-injected {_calibrations(test_run)}, standard "
+            f"{_calibrations(std_run)}.",
+            "",
+            *lines,
+            *bar,
+            "",
+            f"Online trigger on the standard episodes: fired in {fired}. The controlled standard-LIBERO column of "
+            "the paper (91.3 -> 93.7) needs a human-annotated failure onset; there is none here.",
+        ]
+    )
+    show("table1", md, args.publish)
+
+
+def standard_bar(std: dict, suites: list[str]) -> list[str]:
+    """Standard LIBERO: the paired difference per episode and its one-sided 95 % lower bound, per suite and all."""
+    from b2ff_policy.stats import bootstrap_ci
+
+    bar = ["| suite | episodes | policy alone | b2ff (online) | diff | one-sided 95 % lower bound | bar (>= -1) |"]
     bar.append("|---|---|---|---|---|---|---|")
     every: list[float] = []
     for s in [*suites, "all"]:
@@ -132,20 +161,13 @@ def main(args: Args) -> None:
         pb = _rate(std, s, "b2ff@online") if s != "all" else float("nan")
         ok = "pass" if lo >= BAR else "fail"
         bar.append(f"| {s} | {len(d)} | {_fmt(pa)} | {_fmt(pb)} | {100 * np.mean(d):+.1f} | {100 * lo:+.1f} | {ok} |")
-    fired = _fired(std_run)
-    md = "\n".join(
-        [
-            f"Failure-injected: `test` instances rated per suite {_count(inj, suites)} (`{test_run}`, each instance's "
-            f"mean over its draws); standard: episodes per suite {_count(std, suites)} (`{std_run}`). Success (%).",
-            "",
-            *lines,
-            *bar,
-            "",
-            f"Online trigger on the standard episodes: fired in {fired}. The controlled standard-LIBERO column of "
-            "the paper (91.3 -> 93.7) needs a human-annotated failure onset; there is none here.",
-        ]
-    )
-    show("table1", md, args.publish)
+    return bar
+
+
+def _calibrations(run: Path) -> str:
+    rows = [json.loads(x) for x in (run / "episodes.jsonl").read_text().splitlines() if x.strip()]
+    shas = sorted({r["trigger_sha"] for r in rows if r.get("trigger_sha")})
+    return ", ".join(f"`{x}`" for x in shas) or "none"
 
 
 def _count(table: dict, suites: list[str]) -> str:

@@ -102,7 +102,8 @@ def calibrate_suite(
         thresholds[name] = float(np.quantile(mx, config.quantile)) * config.margin
         params[name] = make_metric(name).fit(trajs)
     info = dict(meta or {})
-    info |= {"trajectories": len(trajs), "tasks": tasks, "out_of_fold_max": maxima}
+    versions = {name: make_metric(name).version for name in config.metrics}
+    info |= {"trajectories": len(trajs), "tasks": tasks, "out_of_fold_max": maxima, "metric_versions": versions}
     return SuiteCalibration(suite, enabled_metrics(suite), thresholds, params, info)
 
 
@@ -209,6 +210,14 @@ def load(path: str | Path, suite: str) -> SuiteCalibration:
     if suite not in meta["suites"]:
         raise ValueError(f"the trigger calibration at {path} has no {suite} (it has {', '.join(meta['suites'])})")
     s = meta["suites"][suite]
+    have = s.get("metric_versions", {})  # none stored: made before metrics had versions (all 1)
+    stale = [m for m in s["thresholds"] if m in METRICS and int(have.get(m, 1)) != METRICS[m].version]
+    if stale:
+        raise ValueError(
+            f"the trigger calibration at {path} ({suite}) was made with another version of "
+            + ", ".join(f"{m} (v{int(have.get(m, 1))}, now v{METRICS[m].version})" for m in stale)
+            + ": recalibrate with b2ff calibrate-trigger (its --runs file, where kept, needs no new episodes)"
+        )
     params: dict[str, Params] = {}
     for k, v in load_file(str(path / "model.safetensors")).items():
         su, m, name = k.split("/", 2)

@@ -56,6 +56,7 @@ class Metric(Protocol):
     """A registered trigger metric: ``fit`` on successful trajectories, ``scores`` per executed chunk."""
 
     name: str
+    version: int  # bumped when what it computes changes: a calibration made with another version is refused
 
     def fit(self, trajs: list[Trajectory]) -> Params: ...
 
@@ -96,6 +97,7 @@ class TJ:
     mid-chunk moved where no commanded action takes it."""
 
     name = "tj"
+    version = 1
     ridge = 1e-3
 
     def _xy(self, tr: Trajectory, mu: Any, sd: Any) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -128,25 +130,40 @@ class GP:
 
     A grasp that closed on nothing (the object moved, or the hand was pushed aside) closes further than
     any successful grasp; a gripper that stays open where successful runs held an object, wider. The
-    score is the excess beyond the range in units of the suite's opening spread (0 inside it)."""
+    score is the excess beyond the range in units of the suite's opening spread (0 inside it).
+
+    The command of a chunk is the one it held throughout: a chunk whose gripper command changed on the
+    way (a close sent only at its last action, say) ends with the fingers still between the two ranges,
+    which is no evidence of either; it scores 0 and is not in the fitted bank. (Measured on the standard
+    init states of Object task 3: a close sent at the chunk's last action, width still open, fired GP at
+    2.3 spreads in 5 of 10 nominal episodes; the fingers take several control steps to follow.)"""
 
     name = "gp"
+    version = 2  # 2: transition chunks are not scored (1: the last action's command counted)
     window = 3  # chunks either side of the current one whose successful openings count
     min_neighbours = 5  # fewer: the task's whole range under that command
 
     def _rows(self, tr: Trajectory) -> NDArray[np.float64]:
+        """(k, opening after chunk k, held command: +-1, or 0 where the command changed within the chunk)."""
         k = np.arange(1, tr.n_chunks + 1, dtype=np.float64)
-        cmd = np.sign(tr.chunks[:, -1, 6]) if tr.n_chunks else np.zeros(0)
-        return np.stack([k, _width(tr.states[1:]), cmd], 1)
+        if not tr.n_chunks:
+            return np.zeros((0, 3))
+        signs = np.sign(tr.chunks[:, :, 6])
+        held = np.where((signs == signs[:, -1:]).all(1), signs[:, -1], 0.0)
+        return np.stack([k, _width(tr.states[1:]), held], 1)
 
     def fit(self, trajs: list[Trajectory]) -> Params:
         bank, task = _per_task_bank(trajs, self._rows)
+        keep = bank[:, 2] != 0  # transition chunks: the opening says nothing about either command
+        bank, task = bank[keep], task[keep]
         return {"bank": bank, "bank_task": task, "scale": _scale(bank[:, 1:2])}
 
     def scores(self, params: Params, traj: Trajectory, start: int = 0) -> NDArray[np.float64]:
         bank = _task_rows(params, traj.task, "bank")
         out = np.zeros(max(0, traj.n_chunks - start))
         for i, (k, w, c) in enumerate(self._rows(traj)[start:]):
+            if c == 0:
+                continue  # the command changed within the chunk: the fingers are still following it
             same = bank[bank[:, 2] == c]
             near = same[np.abs(same[:, 0] - k) <= self.window]
             ref = near if len(near) >= self.min_neighbours else same
@@ -165,6 +182,7 @@ class DL:
     with little commanded motion (below the successful runs' 25th percentile) score 0."""
 
     name = "dl"
+    version = 1
     window = 3
 
     @staticmethod
@@ -200,6 +218,7 @@ class TaskTop4:
     phase of the task than the clock says."""
 
     name = "tasktop4"
+    version = 1
     k = 4
 
     @staticmethod
@@ -233,6 +252,7 @@ class Consistency:
     commanded motion's energy that reverses (0: a smooth reach, 1: every action undoes the last)."""
 
     name = "consistency"
+    version = 1
     window = 2
 
     def fit(self, trajs: list[Trajectory]) -> Params:
@@ -254,6 +274,7 @@ class KNNState:
     standardised) to its nearest neighbour among this task's successful trajectories."""
 
     name = "knn-state"
+    version = 1
 
     @staticmethod
     def _z(states: NDArray[np.float64]) -> NDArray[np.float64]:

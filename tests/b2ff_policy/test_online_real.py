@@ -3,6 +3,8 @@ suite, and on a real injected episode the trigger fires after the injection (ci_
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 pytest.importorskip("torch")
@@ -10,13 +12,14 @@ pytest.importorskip("torch")
 from b2ff_gym.instances import load_instances  # noqa: E402
 from b2ff_policy.harness import EvalConfig, run_instance  # noqa: E402
 from b2ff_policy.leaderboard import balanced  # noqa: E402
-from b2ff_policy.online.calibration import SHIPPED, load  # noqa: E402
+from b2ff_policy.online.calibration import SHIPPED, calibration_sha, load  # noqa: E402
 from b2ff_policy.policies import fingerprint, make_policy  # noqa: E402
 from b2ff_policy.protocol import env_kwargs  # noqa: E402
 from b2ff_policy.reference.policy import CHECKPOINTS  # noqa: E402
 from b2ff_policy.triggers import make_trigger  # noqa: E402
 
 SUITES = sorted(p.name for p in CHECKPOINTS.iterdir() if (p / "config.json").exists())
+STRICT = Path(__file__).resolve().parents[2] / "benchmarks/data/triggers/reference_strict"  # trigger_thresholds.py
 
 
 @pytest.mark.parametrize("suite", SUITES)
@@ -27,6 +30,19 @@ def test_the_shipped_calibration_binds_the_shipped_policy(suite):
     assert cal.meta["placement_seeds"][0] == 300_000 and cal.meta["successful"] >= 2 * len(cal.meta["tasks"])
     trig = make_trigger("online", policy=policy, suite=suite)
     assert trig.enabled == cal.enabled and all(t > 0 for t in cal.thresholds.values())
+
+
+@pytest.mark.parametrize("suite", SUITES)
+def test_the_committed_strict_calibration_is_the_shipped_one_rethresholded(suite):
+    """A recalibration of the shipped trigger voids the strict copy: it must be re-made from the new one."""
+    import numpy as np
+
+    strict, shipped = load(STRICT, suite), load(SHIPPED, suite)
+    assert strict.meta["rethresholded"]["from"] == calibration_sha(SHIPPED)
+    assert strict.enabled == shipped.enabled and strict.meta["policy_sha"] == shipped.meta["policy_sha"]
+    for m, arrays in shipped.params.items():
+        for k, v in arrays.items():
+            np.testing.assert_array_equal(strict.params[m][k], v)
 
 
 @pytest.mark.slow

@@ -85,6 +85,21 @@ def test_a_nominal_stream_fires_nothing(suite_cal):
             assert first_crossing(suite_cal, name, stream(seed)) is None, (seed, name)
 
 
+def test_gp_ignores_a_command_that_changed_within_the_chunk(suite_cal):
+    # a close sent only at the last action of the chunk before the grasp: the fingers are still open after
+    # it (measured on Object task 3), so the chunk says nothing about either command's range
+    late = stream(100)
+    late.chunks[T // 2 - 1, -1, 6] = 1.0
+    gp = METRICS["gp"]()
+    assert gp.scores(suite_cal.params["gp"], late)[T // 2 - 1] == 0.0
+    assert first_crossing(suite_cal, "gp", late) is None
+    held = stream(100)  # the same opening under a close held for the whole chunk is out of range
+    held.chunks[T // 2 - 1, :, 6] = 1.0
+    assert first_crossing(suite_cal, "gp", held) == T // 2
+    # a fitted bank keeps no transition chunks
+    assert set(np.unique(gp.fit([late, *NOMINAL[:3]])["bank"][:, 2])) == {-1.0, 1.0}
+
+
 def test_scores_are_causal_and_start_scores_the_tail(suite_cal):
     full = stream(99, "jump")
     for name, met in ((n, METRICS[n]()) for n in METRICS):
@@ -122,6 +137,22 @@ def test_calibration_round_trips_and_keeps_other_suites(tmp_path, suite_cal):
         load(tmp_path, "Long")
     with pytest.raises(ValueError, match="run b2ff calibrate-trigger"):
         load(tmp_path / "nowhere", "Object")
+
+
+def test_a_calibration_of_another_metric_version_is_refused(tmp_path, suite_cal):
+    import json
+
+    save([suite_cal], tmp_path, CalibrationConfig(margin=1.5))
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    assert cfg["suites"]["Object"]["metric_versions"] == {m: METRICS[m].version for m in METRICS}
+    cfg["suites"]["Object"]["metric_versions"]["gp"] = METRICS["gp"].version - 1
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match=r"another version of gp .*recalibrate"):
+        load(tmp_path, "Object")
+    del cfg["suites"]["Object"]["metric_versions"]  # made before metrics had versions: all of them v1
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="another version of gp"):
+        load(tmp_path, "Object")
 
 
 def test_held_out_false_share_and_rethreshold(tmp_path, suite_cal):
