@@ -12,7 +12,9 @@ out-of-fold per-trajectory maxima, times margin m; App. B.2 "Calibration and Run
       b2ff leaderboard --split train --n N --rules no-fix --trigger online --out <out>/train
 
 The rule, fixed before any result: per suite, of the settings whose held-out false share is at most
-``--budget``, the one with the most train detections (ties: the strictest). ``--write DIR`` writes that
+``--budget``, the one with the most train detections (ties: the strictest); where none is within budget,
+the one with the fewest held-out false triggers (ties: most detections, then the strictest), marked so in
+the table. ``--write DIR`` writes that
 calibration (models unchanged, thresholds from the stored maxima; ``calibration.rethreshold``), to pass as
 ``--trigger-calibration DIR`` to the boards, e.g. ``benchmarks/table1.py --calibration DIR``.
 
@@ -38,7 +40,7 @@ class Args:
     policy: str = "reference"
     calibration: str | None = None  # the b2ff calibrate-trigger dir to re-threshold (default: the shipped one)
     quantiles: tuple[float, ...] = (1.0, 0.98, 0.95, 0.9)
-    margins: tuple[float, ...] = (1.0, 1.25, 1.5, 2.0)
+    margins: tuple[float, ...] = (1.0, 1.25, 1.5, 2.0, 2.5, 3.0)
     budget: float = 0.05  # the most held-out nominal false triggers a chosen setting may have
     workers: int = 2
     out: Path = Path("runs/trigger_thresholds")
@@ -57,11 +59,17 @@ def train_detection(rows: list[dict], enabled: tuple[str, ...], thresholds: dict
     return {"detected": sum(o["detected"] for o in at) / n, "early": sum(o["early"] for o in at) / n}
 
 
-def choose(cells: list[dict], budget: float) -> dict | None:
+def choose(cells: list[dict], budget: float) -> tuple[dict | None, bool]:
     """Of the settings within the false-trigger budget, the most train detections; ties: the strictest
-    (highest quantile, then margin). None when no setting is within budget or there is no train run."""
-    ok = [c for c in cells if c["heldout_false"] <= budget and c.get("detected") is not None]
-    return max(ok, key=lambda c: (c["detected"], c["quantile"], c["margin"])) if ok else None
+    (highest quantile, then margin). Where none is within budget, the fewest held-out false triggers (ties:
+    most detections, then the strictest). Returns (setting, within budget); (None, False) with no train run."""
+    rated = [c for c in cells if c.get("detected") is not None]
+    ok = [c for c in rated if c["heldout_false"] <= budget]
+    if ok:
+        return max(ok, key=lambda c: (c["detected"], c["quantile"], c["margin"])), True
+    if rated:
+        return max(rated, key=lambda c: (-c["heldout_false"], c["detected"], c["quantile"], c["margin"])), False
+    return None, False
 
 
 def main(args: Args) -> None:
@@ -86,6 +94,7 @@ def main(args: Args) -> None:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     result: dict = {}
     chosen: dict[str, tuple[float, float]] = {}
+    over: list[str] = []  # suites where no setting is within budget (the fewest false triggers chosen)
     for s in suites:
         cal = load(where, s)
         mx = cal.meta["out_of_fold_max"]
@@ -97,8 +106,11 @@ def main(args: Args) -> None:
                 c = {"quantile": q, "margin": m, "heldout_false": heldout_false_share(mx, cal.enabled, q, m)}
                 c |= train_detection(rows, cal.enabled, th) if rows else {"detected": None, "early": None}
                 cells.append(c)
-        best = choose(cells, args.budget)
-        result[s] = {"enabled": cal.enabled, "train_rows": len(rows), "cells": cells, "chosen": best}
+        best, in_budget = choose(cells, args.budget)
+        result[s] = {"enabled": cal.enabled, "train_rows": len(rows), "cells": cells, "chosen": best,
+                     "within_budget": in_budget}  # fmt: skip
+        if best is not None and not in_budget:
+            over.append(s)
         if best is not None:
             chosen[s] = (best["quantile"], best["margin"])
         for c in cells:
@@ -110,7 +122,9 @@ def main(args: Args) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "trigger_thresholds.json").write_text(json.dumps(result, indent=1) + "\n")
     n_rows = ", ".join(f"{s} {result[s]['train_rows']}" for s in suites)
-    pick = "; ".join(f"{s} q={q:g} m={m:g}" for s, (q, m) in chosen.items()) or "none (no train run or none in budget)"
+    pick = "; ".join(f"{s} q={q:g} m={m:g}" for s, (q, m) in chosen.items()) or "none (no train run)"
+    if over:
+        pick += f" (none within budget in {', '.join(over)}: the fewest held-out false triggers)"
     md = [
         f"Calibration {where.name} ({calibration_sha(where)}), policy `{args.policy}`; injected train rows "
         f"(no-fix continuation, draw 0): {n_rows}; budget {100 * args.budget:g} % held-out false triggers.",
@@ -124,6 +138,8 @@ def main(args: Args) -> None:
     ]
     if args.write is not None and chosen:
         why = f"benchmarks/trigger_thresholds.py: held-out false <= {args.budget:g}, most train detections"
+        if over:
+            why += f" (none within budget in {', '.join(over)}: the fewest held-out false)"
         out = rethreshold(where, args.write, chosen, why)
         md.append(f"\nWritten: `{out}` ({calibration_sha(out)}).")
     show("trigger_thresholds", "\n".join(md), args.publish)
