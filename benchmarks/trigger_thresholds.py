@@ -94,7 +94,6 @@ def main(args: Args) -> None:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     result: dict = {}
     chosen: dict[str, tuple[float, float]] = {}
-    over: list[str] = []  # suites where no setting is within budget (the fewest false triggers chosen)
     for s in suites:
         cal = load(where, s)
         mx = cal.meta["out_of_fold_max"]
@@ -109,8 +108,6 @@ def main(args: Args) -> None:
         best, in_budget = choose(cells, args.budget)
         result[s] = {"enabled": cal.enabled, "train_rows": len(rows), "cells": cells, "chosen": best,
                      "within_budget": in_budget}  # fmt: skip
-        if best is not None and not in_budget:
-            over.append(s)
         if best is not None:
             chosen[s] = (best["quantile"], best["margin"])
         for c in cells:
@@ -122,9 +119,9 @@ def main(args: Args) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "trigger_thresholds.json").write_text(json.dumps(result, indent=1) + "\n")
     n_rows = ", ".join(f"{s} {result[s]['train_rows']}" for s in suites)
-    pick = "; ".join(f"{s} q={q:g} m={m:g}" for s, (q, m) in chosen.items()) or "none (no train run)"
-    if over:
-        pick += f" (none within budget in {', '.join(over)}: the fewest held-out false triggers)"
+    over = [s for s in chosen if not result[s]["within_budget"]]  # the fewest held-out false triggers chosen
+    fallback = f" (none within budget in {', '.join(over)}: the fewest held-out false triggers)" if over else ""
+    pick = ("; ".join(f"{s} q={q:g} m={m:g}" for s, (q, m) in chosen.items()) or "none (no train run)") + fallback
     md = [
         f"Calibration {where.name} ({calibration_sha(where)}), policy `{args.policy}`; injected train rows "
         f"(no-fix continuation, draw 0): {n_rows}; budget {100 * args.budget:g} % held-out false triggers.",
@@ -137,9 +134,7 @@ def main(args: Args) -> None:
         "before the failure.",
     ]
     if args.write is not None and chosen:
-        why = f"benchmarks/trigger_thresholds.py: held-out false <= {args.budget:g}, most train detections"
-        if over:
-            why += f" (none within budget in {', '.join(over)}: the fewest held-out false)"
+        why = f"benchmarks/trigger_thresholds.py: held-out false <= {args.budget:g}, most train detections{fallback}"
         out = rethreshold(where, args.write, chosen, why)
         md.append(f"\nWritten: `{out}` ({calibration_sha(out)}).")
     show("trigger_thresholds", "\n".join(md), args.publish)
