@@ -55,9 +55,9 @@ class EvalConfig:
     rules: tuple[str, ...] = ()  # registered rule names (rules.RULES); empty: every one, the oracle last
     trigger: str = "controlled"  # registered trigger name (triggers.TRIGGERS)
     # the online trigger's calibration dir (b2ff calibrate-trigger; default: the shipped one, if it was
-    # calibrated for this policy) and, if given, the metrics it ORs instead of the suite's enabled set
+    # calibrated for this policy)
     trigger_calibration: str | None = None
-    trigger_metrics: tuple[str, ...] = ()
+    trigger_metrics: tuple[str, ...] = ()  # the metrics the online trigger ORs instead of the suite's enabled set
     trigger_delay: int | None = None  # the delayed trigger's env steps after the injection (default: its own)
     recovery: RecoveryConfig = RecoveryConfig()  # M, Delta, W, history (paper Sec. 4.1)
     seed: int = 0  # the policy's seed and, with the instance id, the rules' rng (rule_seed)

@@ -53,14 +53,19 @@ def settings(args: Args) -> list[tuple[str, str, list[str], tuple[str, ...]]]:
     return out
 
 
-def _rate(run: Path, rule: str) -> tuple[float, int]:
+def _rows(run: Path, rule: str) -> list[dict]:
     rows = [json.loads(x) for x in (run / "episodes.jsonl").read_text().splitlines() if x.strip()]
-    ok = [bool(r["success"]) for r in rows if r["rule"] == rule and r["injected"] and int(r.get("draw", 0)) == 0]
+    return [r for r in rows if r["rule"] == rule and r["injected"] and int(r.get("draw", 0)) == 0]
+
+
+def _rate(run: Path, rule: str) -> tuple[float, int]:
+    ok = [bool(r["success"]) for r in _rows(run, rule)]
     return (float(np.mean(ok)) if ok else float("nan"), len(ok))
 
 
 def main(args: Args) -> None:
     rows = ["| setting | b2ff | oracle (C_f) | instances |", "|---|---|---|---|"]
+    shas: set[str] = set()  # the online rows' trigger calibrations
     for name, what, flags, labels in settings(args):
         run = args.out / name
         rules = ("b2ff", "oracle") if len(labels) == 2 else ("b2ff",)
@@ -71,6 +76,7 @@ def main(args: Args) -> None:
                 workers=args.workers,
             )
         got = [_rate(run, lab) for lab in labels]
+        shas |= {r["trigger_sha"] for lab in labels if lab.endswith("@online") for r in _rows(run, lab)}
         cells = [f"{100 * r:.1f}" if r == r else "-" for r, _ in got] + (["-"] if len(got) == 1 else [])
         rows.append(f"| {what} | {' | '.join(cells)} | {got[0][1]} |")
         if name == f"W{max(args.windows)}":
@@ -83,6 +89,7 @@ def main(args: Args) -> None:
             "shipped selector; success (%) of the injected instances.",
             "",
             *rows,
+            *([f"\nOnline rows: trigger calibration {', '.join(sorted(shas))}."] if shas else []),
         ]
     )
     show("protocol_ablations", md, args.publish)
