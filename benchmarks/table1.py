@@ -117,6 +117,9 @@ def main(args: Args) -> None:
             vals = [_rate(std, s, standard) for s in suites]
             b = [_fmt(x) for x in vals] + [_fmt(avg(vals))]
         lines.append("| " + " | ".join([name, *(_fmt(x) for x in a), _fmt(avg(a)), *b]) + " |")
+    compared = [(best, f"{best} (controlled)"), (f"{best_on}@online", f"{best_on} (online)")]
+    compared += [("b2ff", "b2ff (controlled)"), ("b2ff@online", "b2ff (online)")]
+    pairs = ["", *injected_pairs(inj, suites, compared)]
     bar = ["", *standard_bar(std, suites)]
     if args.fresh_from:
         inits = {i["id"]: i["init_state_id"] for s in suites for i in standard_instances(s)}
@@ -126,11 +129,13 @@ def main(args: Args) -> None:
     md = "\n".join(
         [
             f"Failure-injected: `test` instances rated per suite {_count(inj, suites)} (`{test_run}`, each instance's "
-            f"mean over its draws); standard: episodes per suite {_count(std, suites)} (`{std_run}`). Success (%). "
+            f"mean over its draws: {_draws(test_run)}); standard: episodes per suite"
+            f" {_count(std, suites)} (`{std_run}`). Success (%). "
             f"Online-trigger calibration of the rows: failure-injected {_calibrations(test_run)}, standard "
             f"{_calibrations(std_run)}.",
             "",
             *lines,
+            *pairs,
             *bar,
             "",
             f"Online trigger on the standard episodes: fired in {fired}. The controlled standard-LIBERO column of "
@@ -138,6 +143,39 @@ def main(args: Args) -> None:
         ]
     )
     show("table1", md, args.publish)
+
+
+def injected_pairs(inj: dict, suites: list[str], methods: list[tuple[str, str]]) -> list[str]:
+    """Failure-injected: each method minus ``no-fix`` per instance (means over its draws), with the 95 %
+    percentile-bootstrap interval over instances, per suite and over all rated instances."""
+    from b2ff_policy.stats import bootstrap_ci
+
+    out = ["| minus `no-fix`, failure-injected | " + " | ".join([*suites, "all"]) + " |"]
+    out.append("|" + "---|" * (len(suites) + 2))
+    for rule, name in methods:
+        cells, every = [], []
+        for s in [*suites, "all"]:
+            if s == "all":
+                d = every
+            else:
+                base, ours = inj.get((s, "no-fix"), {}), inj.get((s, rule), {})
+                d = [ours[i] - base[i] for i in base if i in ours]
+                every += d
+            lo, hi = bootstrap_ci(d)
+            cells.append(f"{100 * np.mean(d):+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]" if d else "-")
+        out.append(f"| {name} | " + " | ".join(cells) + " |")
+    return out
+
+
+def _draws(run: Path) -> str:
+    """How many draws the rated no-fix rows have per instance (e.g. "K = 4")."""
+    rows = [json.loads(x) for x in (run / "episodes.jsonl").read_text().splitlines() if x.strip()]
+    per: dict[str, int] = defaultdict(int)
+    for r in rows:
+        if r["rule"] == "no-fix" and r["injected"] and not r.get("transport_error"):
+            per[r["instance"]] += 1
+    ks = sorted(set(per.values()))
+    return "K = " + (str(ks[0]) if len(ks) == 1 else f"{ks[0]}-{ks[-1]}") if ks else "no rows"
 
 
 def standard_bar(std: dict, suites: list[str]) -> list[str]:
