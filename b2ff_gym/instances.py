@@ -124,7 +124,6 @@ def load_instances(suite: str, split: str = "test") -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-
 def standard_instances(suite: str) -> list[dict[str, Any]]:
     """Every task's standard init states as failure-free instances, init-major (init 0 of every task first)."""
     name = get_suite(suite).name
