@@ -53,13 +53,14 @@ def settings(args: Args) -> list[tuple[str, str, list[str], tuple[str, ...]]]:
     return out
 
 
-def _rows(run: Path, rule: str) -> list[dict]:
+def _rows(run: Path) -> list[dict]:
+    """A setting's injected rows of draw 0."""
     rows = [json.loads(x) for x in (run / "episodes.jsonl").read_text().splitlines() if x.strip()]
-    return [r for r in rows if r["rule"] == rule and r["injected"] and int(r.get("draw", 0)) == 0]
+    return [r for r in rows if r["injected"] and int(r.get("draw", 0)) == 0]
 
 
-def _rate(run: Path, rule: str) -> tuple[float, int]:
-    ok = [bool(r["success"]) for r in _rows(run, rule)]
+def _rate(rows: list[dict], rule: str) -> tuple[float, int]:
+    ok = [bool(r["success"]) for r in rows if r["rule"] == rule]
     return (float(np.mean(ok)) if ok else float("nan"), len(ok))
 
 
@@ -75,8 +76,9 @@ def main(args: Args) -> None:
                 run,
                 workers=args.workers,
             )
-        got = [_rate(run, lab) for lab in labels]
-        shas |= {r["trigger_sha"] for lab in labels if lab.endswith("@online") for r in _rows(run, lab)}
+        injected = _rows(run)
+        got = [_rate(injected, lab) for lab in labels]
+        shas |= {r["trigger_sha"] for r in injected if r["rule"] in labels and r["rule"].endswith("@online")}
         cells = [f"{100 * r:.1f}" if r == r else "-" for r, _ in got] + (["-"] if len(got) == 1 else [])
         rows.append(f"| {what} | {' | '.join(cells)} | {got[0][1]} |")
         if name == f"W{max(args.windows)}":

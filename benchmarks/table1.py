@@ -22,6 +22,7 @@ for that baseline. Success over draws where the board ran several (each instance
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -61,9 +62,15 @@ def _board(args: Args, split: str, n: int, rules: tuple[str, ...], out: Path, dr
     )
 
 
+@functools.cache
+def _rows(run: Path) -> list[dict]:
+    """A board's rows, read once per run dir (the table reads them several ways)."""
+    return [json.loads(x) for x in (run / "episodes.jsonl").read_text().splitlines() if x.strip()]
+
+
 def per_instance(run: Path) -> dict[tuple[str, str], dict[str, float]]:
     """(suite, rule label) -> {instance: success averaged over its draws}, rated rows only."""
-    rows = [json.loads(x) for x in (run / "episodes.jsonl").read_text().splitlines() if x.strip()]
+    rows = _rows(run)
     rated = {r["instance"] for r in rows if r["injected"] or r["type"] == "none"}
     acc: dict[tuple[str, str], dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     for r in rows:
@@ -145,6 +152,16 @@ def main(args: Args) -> None:
     show("table1", md, args.publish)
 
 
+def paired_diffs(table: dict, suites: list[str], rule: str) -> dict[str, list[float]]:
+    """Per suite and "all": ``rule`` minus ``no-fix`` on each instance both have (``per_instance`` values)."""
+    out: dict[str, list[float]] = {}
+    for s in suites:
+        base, ours = table.get((s, "no-fix"), {}), table.get((s, rule), {})
+        out[s] = [ours[i] - base[i] for i in base if i in ours]
+    out["all"] = [x for s in suites for x in out[s]]
+    return out
+
+
 def injected_pairs(inj: dict, suites: list[str], methods: list[tuple[str, str]]) -> list[str]:
     """Failure-injected: each method minus ``no-fix`` per instance (means over its draws), with the 95 %
     percentile-bootstrap interval over instances, per suite and over all rated instances."""
@@ -153,14 +170,8 @@ def injected_pairs(inj: dict, suites: list[str], methods: list[tuple[str, str]])
     out = ["| minus `no-fix`, failure-injected | " + " | ".join([*suites, "all"]) + " |"]
     out.append("|" + "---|" * (len(suites) + 2))
     for rule, name in methods:
-        cells, every = [], []
-        for s in [*suites, "all"]:
-            if s == "all":
-                d = every
-            else:
-                base, ours = inj.get((s, "no-fix"), {}), inj.get((s, rule), {})
-                d = [ours[i] - base[i] for i in base if i in ours]
-                every += d
+        cells = []
+        for d in paired_diffs(inj, suites, rule).values():
             lo, hi = bootstrap_ci(d)
             cells.append(f"{100 * np.mean(d):+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]" if d else "-")
         out.append(f"| {name} | " + " | ".join(cells) + " |")
@@ -169,7 +180,7 @@ def injected_pairs(inj: dict, suites: list[str], methods: list[tuple[str, str]])
 
 def _draws(run: Path) -> str:
     """How many draws the rated no-fix rows have per instance (e.g. "K = 4")."""
-    rows = [json.loads(x) for x in (run / "episodes.jsonl").read_text().splitlines() if x.strip()]
+    rows = _rows(run)
     per: dict[str, int] = defaultdict(int)
     for r in rows:
         if r["rule"] == "no-fix" and r["injected"] and not r.get("transport_error"):
@@ -184,14 +195,7 @@ def standard_bar(std: dict, suites: list[str]) -> list[str]:
 
     bar = ["| suite | episodes | policy alone | b2ff (online) | diff | one-sided 95 % lower bound | bar (>= -1) |"]
     bar.append("|---|---|---|---|---|---|---|")
-    every: list[float] = []
-    for s in [*suites, "all"]:
-        if s == "all":
-            d = every
-        else:
-            base, ours = std.get((s, "no-fix"), {}), std.get((s, "b2ff@online"), {})
-            d = [ours[i] - base[i] for i in base if i in ours]
-            every += d
+    for s, d in paired_diffs(std, suites, "b2ff@online").items():
         if not d:
             continue
         lo = bootstrap_ci(d, level=0.90)[0]  # the lower end of a two-sided 90 % interval
@@ -203,7 +207,7 @@ def standard_bar(std: dict, suites: list[str]) -> list[str]:
 
 
 def _calibrations(run: Path) -> str:
-    rows = [json.loads(x) for x in (run / "episodes.jsonl").read_text().splitlines() if x.strip()]
+    rows = _rows(run)
     shas = sorted({r["trigger_sha"] for r in rows if r.get("trigger_sha")})
     return ", ".join(f"`{x}`" for x in shas) or "none"
 
@@ -213,7 +217,7 @@ def _count(table: dict, suites: list[str]) -> str:
 
 
 def _fired(run: Path) -> str:
-    rows = [json.loads(x) for x in (run / "episodes.jsonl").read_text().splitlines() if x.strip()]
+    rows = _rows(run)
     on = [r for r in rows if r["rule"] == "b2ff@online" and int(r.get("draw", 0)) == 0]
     by: dict[str, list[bool]] = defaultdict(list)
     for r in on:
