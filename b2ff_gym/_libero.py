@@ -18,6 +18,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 if os.environ["MUJOCO_GL"] == "egl":
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+# The fast step's modes (b2ff_gym.fast_step): bitwise LIBERO's physics, or one forward per substep
+PHYSICS = ("exact", "split")
+
 # Episode length is enforced by B2FFLiberoEnv in sim steps; robosuite's own horizon is set out of reach.
 _RAW_HORIZON = 1_000_000
 
@@ -67,12 +70,14 @@ def make_raw_env(
     camera_height: int = 128,
     camera_width: int = 128,
     fast_step: bool | None = None,
+    physics: str = "exact",
 ) -> Any:
     """LIBERO's ControlEnv with no camera observables (we render ourselves, only when asked).
 
     ``render=False`` creates no renderer at all. ``hard_reset=False`` keeps the model between resets
     (2-3 s -> 0.03 s). ``fast_step`` installs :mod:`b2ff_gym.fast_step` (bitwise LIBERO's step, faster);
-    ``False`` keeps LIBERO's own step; ``None``: :func:`fast_step_default`.
+    ``False`` keeps LIBERO's own step; ``None``: :func:`fast_step_default`. ``physics``: the fast step's
+    mode (``exact`` / ``split``, :mod:`b2ff_gym.fast_step`).
     """
     from libero.libero.envs.env_wrapper import ControlEnv
 
@@ -92,7 +97,9 @@ def make_raw_env(
     if fast_step:
         from b2ff_gym import fast_step as _fast_step
 
-        _fast_step.install(env)
+        _fast_step.install(env, physics)
+    elif physics != "exact":
+        raise ValueError(f"physics={physics!r} runs on the fast step: drop fast_step=False (or B2FF_FAST_STEP=0)")
     return env
 
 

@@ -13,6 +13,7 @@ import numpy as np
 from gymnasium import spaces
 
 from b2ff_gym import _libero, inject, render, snapshot
+from b2ff_gym._libero import PHYSICS
 from b2ff_gym.failures import FAILURE_TYPES
 from b2ff_gym.options import parse_reset_options
 from b2ff_gym.suites import (
@@ -46,6 +47,10 @@ class B2FFLiberoEnv(gym.Env):
         fast_step: run LIBERO's control step through :mod:`b2ff_gym.fast_step` (bitwise the same
             trajectories, observations and snapshots, faster); ``False`` runs LIBERO's own step.
             Default: on, unless the environment variable ``B2FF_FAST_STEP=0``.
+        physics: ``"exact"`` (bitwise LIBERO's physics) or ``"split"`` (one forward per substep:
+            MuJoCo's ``mj_step1`` -> controller -> ``mj_step2``; the same physics and control law, not the
+            same bits, ~2x faster; README "Physics"). Snapshots carry the mode, and a snapshot of the
+            other mode is refused on restore; :meth:`set_physics` switches a running episode.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -69,8 +74,11 @@ class B2FFLiberoEnv(gym.Env):
         failure_bins: dict[str, tuple[int, ...]] | None = None,
         failure_step_range: tuple[int, int] | None = None,
         fast_step: bool | None = None,
+        physics: str = "exact",
     ) -> None:
         self.suite = get_suite(suite)
+        if physics not in PHYSICS:
+            raise ValueError(f"physics {physics!r} is not one of {', '.join(PHYSICS)}")
         if obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode {obs_mode!r} is not one of {', '.join(OBS_MODES)}")
         if render_mode not in (None, "rgb_array"):
@@ -96,6 +104,9 @@ class B2FFLiberoEnv(gym.Env):
         self.failure_step_range = tuple(failure_step_range or self.suite.failure_step_range)
         self._needs_renderer = obs_mode != "state" or render_mode is not None
         self.fast_step = _libero.fast_step_default() if fast_step is None else bool(fast_step)
+        if physics == "split" and not self.fast_step:
+            raise ValueError("physics='split' runs on the fast step: drop fast_step=False (or B2FF_FAST_STEP=0)")
+        self.physics = physics
 
         # Observation layout: object slots then articulation joints, padded to the suite maximum
         # unless the task is fixed (see README "Observations").
@@ -130,7 +141,12 @@ class B2FFLiberoEnv(gym.Env):
         info = _libero.task_info(self.suite.libero_name, task_id)
         h, w = self.camera_size
         self._raw = _libero.make_raw_env(
-            info["bddl_file"], render=self._needs_renderer, camera_height=h, camera_width=w, fast_step=self.fast_step
+            info["bddl_file"],
+            render=self._needs_renderer,
+            camera_height=h,
+            camera_width=w,
+            fast_step=self.fast_step,
+            physics=self.physics,
         )
         self._raw.seed(0)
         self._raw.reset()  # the one slow (model-building) reset per task
@@ -176,6 +192,18 @@ class B2FFLiberoEnv(gym.Env):
         self._sampled_fixtures = (ids, model.body_pos[ids].copy(), model.body_quat[ids].copy())
         return e.sim.get_state().flatten()
 
+    def set_physics(self, physics: str) -> None:
+        """Switch the physics mode (``exact`` / ``split``) from the next step on, mid-episode too (the
+        validation of ``split`` branches it from ``exact`` recovery entries). Snapshots taken after it
+        carry the new mode."""
+        if physics not in PHYSICS:
+            raise ValueError(f"physics {physics!r} is not one of {', '.join(PHYSICS)}")
+        if physics == "split" and not self.fast_step:
+            raise ValueError("physics='split' runs on the fast step: this env was made with fast_step=False")
+        if self._raw is not None and self.fast_step:
+            self._raw.env._b2ff_fast_step.set_physics(physics)  # raises where the integrator cannot split
+        self.physics = physics
+
     @property
     def raw_env(self) -> Any:
         """The underlying LIBERO ``ControlEnv`` (privileged access for experts and tests)."""
@@ -219,6 +247,7 @@ class B2FFLiberoEnv(gym.Env):
             "task_id": self._task_id,
             "init_state_id": ep["init_state_id"],
             "placement_seed": ep["placement_seed"],
+            "physics": self.physics,
             "is_success": ep["success"],
             "sim_steps": sim_steps,
             "episode_sim_steps": ep["t"],
@@ -336,6 +365,7 @@ class B2FFLiberoEnv(gym.Env):
         extra = {
             "suite": self.suite.name,
             "task_id": self._task_id,
+            "physics": self.physics,
             "episode": copy.deepcopy(self._episode),
             "np_random": copy.deepcopy(self.np_random.bit_generator.state),
             "raw_obs": copy.deepcopy(self._raw_obs),
@@ -347,6 +377,12 @@ class B2FFLiberoEnv(gym.Env):
         extra = snap.extra
         if extra.get("suite") != self.suite.name:
             raise ValueError(f"snapshot of suite {extra.get('suite')!r} cannot be restored in {self.suite.name!r}")
+        physics = extra.get("physics", "exact")  # snapshots from before the option were exact
+        if physics != self.physics:
+            raise ValueError(
+                f"snapshot taken under physics={physics!r} cannot be restored under physics={self.physics!r}: "
+                f"its future would mix modes (make the env with physics={physics!r}, or call set_physics first)"
+            )
         if self.fixed_task_id is not None and extra["task_id"] != self.fixed_task_id:
             raise ValueError(f"snapshot task {extra['task_id']} differs from the env's fixed task {self.fixed_task_id}")
         self._load_task(extra["task_id"])

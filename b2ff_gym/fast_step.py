@@ -53,8 +53,15 @@ from typing import Any
 import mujoco
 import numpy as np
 from robosuite.controllers.osc import OperationalSpaceController
+from robosuite.models.grippers.panda_gripper import PandaGripper
 from robosuite.utils.control_utils import nullspace_torques, opspace_matrices, orientation_error
 
+from b2ff_gym._libero import PHYSICS
+from b2ff_gym.osc import osc_hold
+
+SPLIT_CONTROLLERS = ("compiled", "robosuite")
+# LIBERO's BDDLBaseDomain._pre_action only calls robosuite's RobotEnv._pre_action (robot.control per robot)
+_STOCK_PRE_ACTIONS = ("RobotEnv._pre_action", "BDDLBaseDomain._pre_action")
 _SKIP_POS_VEL = int(mujoco.mjtStage.mjSTAGE_VEL)
 _SPLIT_INTEGRATORS = (int(mujoco.mjtIntegrator.mjINT_EULER), int(mujoco.mjtIntegrator.mjINT_IMPLICIT))
 
@@ -62,11 +69,17 @@ _SPLIT_INTEGRATORS = (int(mujoco.mjtIntegrator.mjINT_EULER), int(mujoco.mjtInteg
 class FastStep:
     """The fast path installed on one robosuite env (``ControlEnv.env``); see the module docstring."""
 
-    def __init__(self, env: Any) -> None:
+    def __init__(self, env: Any, physics: str = "exact", split_controller: str = "compiled") -> None:
+        if split_controller not in SPLIT_CONTROLLERS:
+            raise ValueError(f"split_controller {split_controller!r} is not one of {', '.join(SPLIT_CONTROLLERS)}")
         self.env = env
         self.n_substeps = int(env.control_timestep / env.model_timestep)
         self.stats = {"substeps": 0, "skipped_forwards": 0, "split_steps": 0, "fallbacks": 0, "observable_loops": 0}
+        self.physics = "exact"
+        self.split_controller = split_controller  # "robosuite": split's step order with exact's controller code
+        self.substep_hook: Any = None  # called with this object after every substep (tests, benchmarks)
         self._in_substep = False
+        self._hold: Any = None  # split: this control step's compiled control (``_holder``)
         self._f1: tuple[bytes, bytes] | None = None
         self._f1_stable = False  # the reference qpos is known to survive MuJoCo's re-normalisation
         self._orig_env_step = env.step
@@ -74,6 +87,18 @@ class FastStep:
         self.sim: Any = None
         env.step = self.step
         self._bind()
+        self.set_physics(physics)
+
+    def set_physics(self, physics: str) -> None:
+        """Switch between ``exact`` (bitwise LIBERO's step) and ``split`` (one forward per substep)."""
+        if physics not in PHYSICS:
+            raise ValueError(f"physics {physics!r} is not one of {', '.join(PHYSICS)}")
+        if physics == "split" and not self.split_ok:
+            raise ValueError(
+                f"physics='split' needs MuJoCo's mj_step1/mj_step2 split, which this model's integrator "
+                f"({mujoco.mjtIntegrator(int(self.model.opt.integrator)).name}) does not have: use physics='exact'"
+            )
+        self.physics = physics
 
     def _bind(self) -> None:
         """(Re)attach to the env's current sim and robots. robosuite builds a new controller on every
@@ -84,6 +109,8 @@ class FastStep:
             self.sim = env.sim
             self.model, self.data = env.sim.model._model, env.sim.data._data
             self.split_ok = int(self.model.opt.integrator) in _SPLIT_INTEGRATORS
+            if self.physics == "split" and not self.split_ok:
+                self.set_physics("split")  # raises, naming the integrator
             self.sim.forward = self.forward
             self.sim.step = self.sim_step
         for robot in env.robots:
@@ -113,7 +140,10 @@ class FastStep:
         return self._f1_stable
 
     def forward(self) -> None:
-        """``sim.forward()``: F2 of a substep skips the position/velocity stages F1 computed."""
+        """``sim.forward()``: F2 of a substep skips the position/velocity stages F1 computed; under
+        ``split`` the controller's forward is none at all (``mj_step1`` just computed what it reads)."""
+        if self._in_substep and self.physics == "split":
+            return
         if self._in_substep and self._unchanged():
             mujoco.mj_forwardSkip(self.model, self.data, _SKIP_POS_VEL, 0)
             self.stats["skipped_forwards"] += 1
@@ -142,10 +172,54 @@ class FastStep:
         self.stats["split_steps"] += 1
 
     # ------------------------------------------------------------------ the control step
+    def _substep_exact(self, action: Any, policy_step: bool) -> None:
+        mujoco.mj_forward(self.model, self.data)  # F1 = sim.forward()
+        self._set_reference()
+        self._in_substep = True
+        try:
+            self.env._pre_action(action, policy_step)  # controller: F2 via self.forward
+            self.sim_step()
+        finally:
+            self._in_substep = False
+            self._f1 = None
+
+    def _substep_split(self, action: Any, policy_step: bool) -> None:
+        """``mj_step1`` (position and velocity stages), the controller on them, ``mj_step2`` (actuation,
+        acceleration, constraint solve, integration): MuJoCo's documented pattern for a controller."""
+        mujoco.mj_step1(self.model, self.data)
+        if self._hold is not None and not policy_step:
+            self._hold()
+        else:
+            self._in_substep = True
+            try:
+                self.env._pre_action(action, policy_step)
+            finally:
+                self._in_substep = False
+            if policy_step:
+                self._hold = self._holder(action)
+        mujoco.mj_step2(self.model, self.data)
+        self.stats["split_steps"] += 1
+
+    def _holder(self, action: Any) -> Any:
+        """The compiled per-substep control of this control step (``_osc_holder``), where it applies: one
+        robot with the lean binding, robosuite's ``_pre_action`` (LIBERO's only calls it), and
+        ``split_controller="compiled"``; else None (robosuite's path on every substep)."""
+        env = self.env
+        if self.split_controller != "compiled" or len(env.robots) != 1:
+            return None
+        if type(env)._pre_action.__qualname__ not in _STOCK_PRE_ACTIONS:
+            return None
+        b = _RobotBinding.current(env.robots[0])
+        if b is None or b.holder is None:
+            return None
+        return b.holder(np.asarray(action)[: env.robots[0].action_dim])
+
     def step(self, action: Any) -> tuple[Any, float, bool, dict]:
         """``BDDLBaseDomain.step`` -> ``MujocoEnv.step`` with the shortcuts above (same call order)."""
         env = self.env
         if env.viewer is not None:  # on-screen viewers (not used by b2ff) keep LIBERO's step
+            if self.physics == "split":
+                raise RuntimeError("physics='split' does not run with an on-screen viewer: use physics='exact'")
             return self._orig_env_step(action)
         if env.action_dim == 4 and len(action) > 4:  # BDDLBaseDomain.step: OSC_POSITION conversion
             action = np.concatenate((np.array(action)[:3], np.array(action)[-1:]), axis=-1)
@@ -153,19 +227,15 @@ class FastStep:
             raise ValueError("executing action in terminated episode")
         self._bind()
         env.timestep += 1
+        substep = self._substep_split if self.physics == "split" else self._substep_exact
+        self._hold = None
         obs_group = _ObservableGroup.of(env)
         policy_step = True
         for _ in range(self.n_substeps):
-            mujoco.mj_forward(self.model, self.data)  # F1 = sim.forward()
-            self._set_reference()
-            self._in_substep = True
-            try:
-                env._pre_action(action, policy_step)  # controller: F2 via self.forward
-                self.sim_step()
-            finally:
-                self._in_substep = False
-                self._f1 = None
+            substep(action, policy_step)
             self.stats["substeps"] += 1
+            if self.substep_hook is not None:
+                self.substep_hook(self)
             if obs_group is None:
                 self._orig_update_observables()
                 self.stats["observable_loops"] += 1
@@ -268,7 +338,8 @@ class _RobotBinding:
         # computed by robosuite's own properties, with no binding in place yet
         self.constants = {n: getattr(robot, n) for n in ("torque_limits", "action_limits", "action_dim")}
         c = self.controller
-        c.update = _controller_update(c)
+        kin = _Kinematics(c)
+        c.update = _controller_update(c, kin)
         lean = (
             isinstance(c, OperationalSpaceController)
             and c.interpolator_pos is None
@@ -277,9 +348,14 @@ class _RobotBinding:
             and type(c).torque_compensation is OperationalSpaceController.torque_compensation
             and robot.has_gripper
             and getattr(type(robot).control, "__qualname__", "") == "SingleArm.control"
+            and c.impedance_mode == "fixed"
         )
+        self.holder = None
         if lean:
-            robot.control = _robot_control(robot, robot.control, self.constants["torque_limits"])
+            limits = self.constants["torque_limits"]
+            robot.control = _robot_control(robot, robot.control, limits)
+            if type(robot.gripper).format_action is PandaGripper.format_action:
+                self.holder = _osc_holder(robot, kin, limits)
         robot._b2ff_binding = self
 
     @staticmethod
@@ -289,34 +365,44 @@ class _RobotBinding:
         return b if b is not None and b.controller is robot.controller and b.sim is robot.sim else None
 
 
-def _controller_update(c: Any):
+class _Kinematics:
+    """The eef site id and the scratch buffers the controller's kinematics are read into: filled by
+    ``mj_jacSite`` / ``mj_fullM`` and only read through copies (or by the compiled law, which copies)."""
+
+    def __init__(self, c: Any) -> None:
+        sim = c.sim
+        self.model, self.data = sim.model._model, sim.data._data
+        self.sid = sim.model.site_name2id(c.eef_name)
+        nv = self.model.nv
+        self.jacp, self.jacr = np.zeros((3, nv)), np.zeros((3, nv))
+        self.full_m = np.zeros((nv, nv))
+        # mujoco < 3.2: mj_fullM(m, dst, qM); later: mj_fullM(m, d, dst) (LIBERO-PRO patches robosuite so)
+        self._new_full_m = not hasattr(self.data, "qM")
+
+    def jacobians(self) -> None:
+        mujoco.mj_jacSite(self.model, self.data, self.jacp, self.jacr, self.sid)
+
+    def full_inertia(self) -> None:
+        if self._new_full_m:
+            mujoco.mj_fullM(self.model, self.data, self.full_m)
+        else:
+            mujoco.mj_fullM(self.model, self.full_m, self.data.qM)
+
+
+def _controller_update(c: Any, kin: _Kinematics):
     """robosuite ``Controller.update`` with the eef site id looked up once and one ``mj_jacSite`` call
     for both Jacobian halves (``mj_jacSite`` fills each half from the same ``cdof`` independently)."""
     sim = c.sim
-    model, data = sim.model._model, sim.data._data
-    sid = sim.model.site_name2id(c.eef_name)
-    nv = model.nv
+    data, sid, jacp, jacr, full_m = kin.data, kin.sid, kin.jacp, kin.jacr, kin.full_m
     # Index lists: fancy indexing copies, as robosuite's np.array(...[index]) does.
     qpos_index, qvel_index = list(c.qpos_index), list(c.qvel_index)
-    # Scratch buffers, fully overwritten by mj_jacSite / mj_fullM and only read through copies.
-    jacp, jacr = np.zeros((3, nv)), np.zeros((3, nv))
-    full_m = np.zeros((nv, nv))
-    # mujoco < 3.2: mj_fullM(m, dst, qM); later: mj_fullM(m, d, dst) (LIBERO-PRO patches robosuite so)
-    if hasattr(data, "qM"):
-
-        def full_inertia() -> None:
-            mujoco.mj_fullM(model, full_m, data.qM)
-    else:
-
-        def full_inertia() -> None:
-            mujoco.mj_fullM(model, data, full_m)
 
     def update(force: bool = False) -> None:
         if c.new_update or force:
             sim.forward()
             c.ee_pos = np.array(data.site_xpos[sid])
             c.ee_ori_mat = np.array(data.site_xmat[sid].reshape([3, 3]))
-            mujoco.mj_jacSite(model, data, jacp, jacr, sid)
+            kin.jacobians()
             qvel = data.qvel
             c.ee_pos_vel = np.dot(jacp, qvel)
             c.ee_ori_vel = np.dot(jacr, qvel)
@@ -325,11 +411,54 @@ def _controller_update(c: Any):
             c.J_pos = jacp[:, qvel_index]
             c.J_ori = jacr[:, qvel_index]
             c.J_full = np.concatenate([c.J_pos, c.J_ori])  # = np.vstack of two 2-D arrays
-            full_inertia()
+            kin.full_inertia()
             c.mass_matrix = full_m[qvel_index, :][:, qvel_index]
             c.new_update = False
 
     return update
+
+
+def _osc_holder(robot: Any, kin: _Kinematics, torque_limits: tuple[np.ndarray, np.ndarray]):
+    """``split``'s control on the substeps between policy steps (``SingleArm.control`` with no new goal
+    and no history buffers, a Panda gripper): robosuite's OSC law, the torque limits and the gripper's
+    ramp as one compiled call (:func:`b2ff_gym.osc.osc_hold`) on the kinematics ``mj_step1`` just
+    computed. ``holder(action)`` binds one control step's goal and gripper action and returns the
+    per-substep call. The controller's cached kinematics (``ee_pos``, ``J_full``...) stay as the policy
+    step left them: nothing reads them before the next policy step recomputes them."""
+    c, gripper, sim = robot.controller, robot.gripper, robot.sim
+    data, sid = kin.data, kin.sid
+    qpos_index = np.asarray(c.qpos_index, np.int64)
+    qvel_index = np.asarray(c.qvel_index, np.int64)
+    low, high = (np.ascontiguousarray(x, np.float64) for x in torque_limits)
+    arm_idx = np.asarray(robot._ref_joint_actuator_indexes, np.int64)
+    grip_idx = np.asarray([sim.model.actuator_name2id(a) for a in gripper.actuators], np.int64)
+    ctrl_range = sim.model.actuator_ctrlrange[grip_idx]
+    bias = 0.5 * (ctrl_range[:, 1] + ctrl_range[:, 0])
+    weight = 0.5 * (ctrl_range[:, 1] - ctrl_range[:, 0])
+    cdim, adim = c.control_dim, robot.action_dim
+
+    def holder(action: Any) -> Any:
+        assert len(action) == adim, f"environment got invalid action dimension -- expected {adim}, got {len(action)}"
+        # PandaGripper.format_action's increment, by its own expression
+        step = np.array([-1.0, 1.0]) * gripper.speed * np.sign(action[cdim:])
+        gripper.current_action = np.array(gripper.current_action, np.float64)  # advanced in place below
+        goal = tuple(np.ascontiguousarray(x, np.float64) for x in (c.goal_pos, c.goal_ori, c.kp, c.kd, c.initial_joint))
+        uncoupling = bool(c.uncoupling)
+        current = gripper.current_action
+
+        def hold() -> None:
+            kin.jacobians()
+            kin.full_inertia()
+            robot.torques = osc_hold(
+                kin.full_m, kin.jacp, kin.jacr, data.qpos, data.qvel, data.qfrc_bias, qpos_index, qvel_index,
+                data.site_xpos[sid], data.site_xmat[sid].reshape(3, 3), *goal, uncoupling, low, high,
+                data.ctrl, arm_idx, grip_idx, bias, weight, current, step,
+            )  # fmt: skip
+            c.new_update = True
+
+        return hold
+
+    return holder
 
 
 def _osc_torques(c: Any) -> np.ndarray:
@@ -375,12 +504,13 @@ def _robot_control(robot: Any, original: Any, torque_limits: tuple[np.ndarray, n
     return control
 
 
-def install(raw_env: Any) -> FastStep:
+def install(raw_env: Any, physics: str = "exact") -> FastStep:
     """Install the fast step on a LIBERO ``ControlEnv`` (or a robosuite env); returns the handle."""
     env = getattr(raw_env, "env", raw_env)
     existing = getattr(env, "_b2ff_fast_step", None)
     if existing is not None:
+        existing.set_physics(physics)
         return existing
-    fast = FastStep(env)
+    fast = FastStep(env, physics)
     env._b2ff_fast_step = fast
     return fast
