@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from b2ff_gym._libero import PHYSICS
 from b2ff_gym.instances import failure_of
 from b2ff_gym.snapshot import find_snapshotable
 from b2ff_policy.draws import DRAW_FROM, ActionNoise, draw_seed
@@ -46,6 +47,7 @@ from b2ff_policy.rules import NoFix, SelectionRule, make_rule, rule_options
 from b2ff_policy.triggers import ReportsValues, Trigger, make_trigger, trigger_options
 
 BRANCHING = ("auto", "on", "off")
+PHYSICS_FROM = ("start", "trigger")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,6 +74,17 @@ class EvalConfig:
     # write trace.jsonl: one line per decision point of every row (chunk index, mode, milestone index,
     # latency, the policy's chunk); `b2ff trace-summary` reads it (rows carry it as "_trace", not stored)
     trace: bool = False
+    # the simulator's physics: exact (bitwise LIBERO's) | split (one forward per substep, ~2x faster; the
+    # same physics and control law, not the same bits: README "Physics")
+    physics: str = "exact"
+    # where that physics starts: start (the whole episode) | trigger (the shared prefix, injection included,
+    # runs exact and every branch from its recovery entry runs --physics: split validated against exact
+    # labels on identical failure states)
+    physics_from: str = "start"
+
+    def env_physics(self) -> str:
+        """The physics an env for this config is made with (the prefix's, with ``physics_from=trigger``)."""
+        return "exact" if self.physics_from == "trigger" else self.physics
 
     def rule_names(self) -> tuple[str, ...]:
         from b2ff_policy.rules import RULES
@@ -88,6 +101,12 @@ class EvalConfig:
             raise ValueError(f"draw_sigma must be >= 0, got {self.draw_sigma}")
         if self.draw_from not in DRAW_FROM:
             raise ValueError(f"draw_from {self.draw_from!r} is not one of {', '.join(DRAW_FROM)}")
+        if self.physics not in PHYSICS:
+            raise ValueError(f"physics {self.physics!r} is not one of {', '.join(PHYSICS)}")
+        if self.physics_from not in PHYSICS_FROM:
+            raise ValueError(f"physics_from {self.physics_from!r} is not one of {', '.join(PHYSICS_FROM)}")
+        if self.physics_from == "trigger" and self.branching == "off":
+            raise ValueError("physics_from='trigger' switches physics at the shared prefix's end: it needs branching")
         for r in self.rule_names():
             make_rule(r)
         make_trigger(self.trigger, **self.trigger_options())
@@ -182,6 +201,8 @@ def _row(instance: dict[str, Any], rule: str, seed: int, run: _Run, draw: int = 
             "trigger_sha": getattr(trig, "calibration_sha", None),
             "trigger_values": trig.values(),
         }
+    if "physics" in run.info:  # a B2FF env says which physics ran the episode's end
+        extra = {**extra, "physics": run.info["physics"]}
     ftype, fbin = failure_of(instance)
     return {
         "instance": instance["id"],
@@ -300,6 +321,8 @@ def run_instance(
     check_chunk_length(env, policy)
     check_observations(policy, env)
     branched, _ = branching_mode(policy, env, config.branching)
+    if config.physics_from == "trigger" and not branched:
+        raise ValueError("physics_from='trigger' branches from the prefix's recovery entry: it needs a branched run")
     offline = [r for r, rule in rules.items() if getattr(rule, "needs_snapshot", False)]
     if offline:
         find_snapshotable(env)  # the oracle branches from the failure snapshot: say so before running
@@ -375,10 +398,22 @@ class _Prefix:
 def _prefix(env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, bound: dict, d: _Draw) -> _Prefix:
     t0 = time.perf_counter()
     w0 = RecoveryWrapper(policy, NoFix(), config.make_trigger(bound), config.recovery, trace=config.trace)
+    senv = find_snapshotable(env)
+    if config.physics_from == "trigger":
+        _set_physics(senv, "exact")
     obs, info = reset_episode(env, w0, instance, config.seed, d.policy_seed)
     pre = run_episode(env, w0, obs, info, hooks=_PauseAtTrigger(w0), noise=d.noise)
-    snap = find_snapshotable(env).snapshot() if pre.paused else None
+    if pre.paused and config.physics_from == "trigger":  # the branches run --physics from here
+        _set_physics(senv, config.physics)
+    snap = senv.snapshot() if pre.paused else None
     return _Prefix(w0, pre, snap, pre.new_sim_steps, time.perf_counter() - t0)
+
+
+def _set_physics(env: Any, physics: str) -> None:
+    set_physics = getattr(env, "set_physics", None)  # B2FFLiberoEnv; a fake env runs its one physics
+    if set_physics is None:
+        raise TypeError(f"{type(env).__name__} has no set_physics(): physics_from='trigger' needs a B2FF env")
+    set_physics(physics)
 
 
 def _draw_rows(

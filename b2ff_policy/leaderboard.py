@@ -168,7 +168,7 @@ def _worker(job: _Job) -> list[dict]:
     fp = fingerprint(policy)
     caps = capabilities(policy)
     noise = noise_label(job.config.draw_sigma, job.config.draw_from) if caps.deterministic else SEED_DRAWS
-    env = B2FFLiberoEnv(job.suite, inject=True, **env_kwargs(policy))
+    env = B2FFLiberoEnv(job.suite, inject=True, physics=job.config.env_physics(), **env_kwargs(policy))
     _, how = branching_mode(policy, env, job.config.branching)
     rows: list[dict] = []
     try:
@@ -185,6 +185,8 @@ def _worker(job: _Job) -> list[dict]:
                 got += [r | {"rule": rule_label(r["rule"], trig)} for r in part]
             for r in got:
                 extra = {"draw_noise": noise} if r["draw"] > 0 else {}  # draw 0 has none
+                if job.config.physics_from != "start":
+                    extra["physics_from"] = job.config.physics_from
                 rows.append(
                     {"policy": label, **r, "policy_sha": fp["sha"], "policy_fingerprint": fp, "branching": how}
                     | extra
@@ -261,6 +263,7 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     for s in suites:
         _check_fingerprint(done, policy_of, s, labels[s], {i["id"] for i in insts[s]}, path)
     _check_draw_noise(done, noise_label(cfg.eval.draw_sigma, cfg.eval.draw_from), path)
+    _check_physics(done, cfg.eval, path)
     _check_selectors(done, rules, policy_of, cfg, suites)
     _check_trigger(done, cfg)
     draws = range(cfg.eval.draws)
@@ -350,6 +353,7 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
                 "policy": r["policy"],
                 "policy_sha": r["policy_sha"],
                 "init_state_id": inst["init_state_id"],
+                "physics": r.get("physics", "exact"),
             }
             oracle_data.write_sample(
                 _oracle_path(cfg, r["suite"]),
@@ -570,6 +574,21 @@ def _check_trigger(done: dict, cfg: LeaderboardConfig) -> None:
         raise ValueError(
             f"{cfg.out / 'episodes.jsonl'} holds {trig!r} rows of another trigger calibration "
             f"({', '.join(sorted(have - {now}))}; now {now}): use another --out, or delete those rows"
+        )
+
+
+def _check_physics(done: dict, ecfg: EvalConfig, path: Path) -> None:
+    """Refuse to resume into rows made under another physics mode (rows without the field are exact's),
+    or with it switched at another point (``physics_from``); no ``--allow-mixed`` for this."""
+    now = (ecfg.physics, ecfg.physics_from)
+    other = {(r.get("physics", "exact"), r.get("physics_from", "start")) for r in done.values()} - {now}
+    if ecfg.physics_from == "trigger":  # rows whose episode ended before the trigger never switched
+        other -= {("exact", "trigger")}
+    if other:
+        said = ", ".join(f"physics={p} from {f}" for p, f in sorted(other))
+        raise ValueError(
+            f"{path} holds rows made with {said}; now physics={now[0]} from {now[1]}: use another --out "
+            "(boards of different physics are compared over draws, never mixed)"
         )
 
 

@@ -116,6 +116,7 @@ def provenance(
         "policies": dict(policies or {}),
         "selectors": dict(selectors or {}),
         "split": cfg.split,
+        "physics": {"physics": cfg.eval.physics, "from": cfg.eval.physics_from},
         "instances": instance_hashes(suites, cfg.split),
         "command": list(sys.argv),
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -150,6 +151,8 @@ def _fields(run: dict[str, Any]) -> dict[str, Any]:
     f: dict[str, Any] = {k: run.get("versions", {}).get(k) for k in COMPARED_VERSIONS}
     f |= {f"machine {k}": run.get("machine", {}).get(k) for k in COMPARED_MACHINE}
     f["policy"] = run.get("policy")
+    phys = run.get("physics") or {}  # a session from before the option ran exact physics from the start
+    f["physics"] = f"{phys.get('physics', 'exact')} from {phys.get('from', 'start')}"
     f |= {f"policy fingerprint on {s}": fp.get("sha") for s, fp in run.get("policies", {}).items()}
     f |= {f"instances {name}": sha for name, sha in run.get("instances", {}).items()}
     return f

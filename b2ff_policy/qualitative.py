@@ -161,7 +161,14 @@ def write_qualitative(
             continue
         kw = env_kwargs(policy)  # obs mode and camera size; this env steps per action (decision_chunk)
         kw = {k: v for k, v in kw.items() if k != "action_chunk"}
-        env = B2FFLiberoEnv(s, inject=True, decision_chunk=policy.chunk_length, render_mode="rgb_array", **kw)
+        env = B2FFLiberoEnv(
+            s,
+            inject=True,
+            decision_chunk=policy.chunk_length,
+            render_mode="rgb_array",
+            physics=cfg.eval.env_physics(),  # from reset: physics_from=trigger episodes show exact's
+            **kw,
+        )
         try:
             for inst in _pick_instances(insts[s], oracle_rows, cfg.qualitative):
                 entry: dict[str, Any] = {

@@ -96,3 +96,44 @@ def test_the_oracle_is_a_registered_rule_that_only_the_harness_runs():
     w = RecoveryWrapper(DeterministicFake(), oracle, make_trigger("controlled"))
     with pytest.raises(RuntimeError, match="cannot select online"):
         run_recovery_episode(_env(), w, fake_instance())
+
+
+class _TwoPhysicsEnv(FakeInjectEnv):
+    """The fake env with a physics switch that says in ``info`` which physics ran (as B2FFLiberoEnv)."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.physics, self.switches = "exact", []
+
+    def set_physics(self, physics):
+        self.physics = physics
+        self.switches.append((getattr(self, "t", None), physics))
+
+    def _info(self):
+        return {**super()._info(), "physics": self.physics}
+
+
+def test_physics_from_trigger_runs_the_prefix_exact_and_every_branch_split():
+    env = _TwoPhysicsEnv(horizon=100, goal=0.8)
+    cfg = EvalConfig(rules=("no-fix", "fixed-near", ORACLE), physics="split", physics_from="trigger", draws=2)
+    rows = run_instance(env, DeterministicFake(), fake_instance(), cfg)
+    assert {r["physics"] for r in rows} == {"split"}
+    # one prefix for both draws: exact before the reset, split from the recovery entry (3 chunks of 5)
+    assert env.switches == [(None, "exact"), (15, "split")]
+    plain = EvalConfig(rules=cfg.rules, draws=2)
+    exact = run_instance(FakeInjectEnv(horizon=100, goal=0.8), DeterministicFake(), fake_instance(), plain)
+    assert [r["success"] for r in rows] == [r["success"] for r in exact]  # the fake's physics is one physics
+    ended = _TwoPhysicsEnv(horizon=100, goal=0.8, inject_step=95)  # success before the trigger: never split
+    assert {r["physics"] for r in run_instance(ended, DeterministicFake(), fake_instance(), cfg)} == {"exact"}
+
+
+def test_physics_options_are_checked_before_running():
+    with pytest.raises(ValueError, match="physics 'fast' is not one of exact, split"):
+        EvalConfig(physics="fast").validate()
+    with pytest.raises(ValueError, match="physics_from 'reset' is not one of start, trigger"):
+        EvalConfig(physics_from="reset").validate()
+    with pytest.raises(ValueError, match="needs branching"):
+        EvalConfig(physics="split", physics_from="trigger", branching="off").validate()
+    with pytest.raises(TypeError, match="has no set_physics"):
+        cfg = EvalConfig(rules=("no-fix",), physics="split", physics_from="trigger")
+        run_instance(FakeInjectEnv(), DeterministicFake(), fake_instance(), cfg)

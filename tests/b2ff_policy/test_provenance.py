@@ -144,3 +144,24 @@ def test_check_resume_names_a_changed_fingerprint_and_instance_file(board):
     mixed = provenance.check_resume(doc, later, allow_mixed=True)
     assert provenance.mixed(mixed["runs"]) == ["instances object_test.jsonl", "policy fingerprint on Object"]
     assert provenance.check_resume(doc, {**new, "policies": {}}, allow_mixed=False)  # a suite not run yet
+
+
+def test_resume_under_another_physics_is_refused_even_when_mixing_is_allowed(board):
+    import dataclasses
+
+    run_leaderboard(board)
+    _drop_rows(board, 2)
+    split = dataclasses.replace(board.eval, physics="split")
+    for allow in (False, True):
+        cfg = LeaderboardConfig(**{**board.__dict__, "eval": split, "allow_mixed": allow})
+        with pytest.raises(ValueError, match="rows made with physics=exact from start; now physics=split from start"):
+            run_leaderboard(cfg)
+    assert len((board.out / "episodes.jsonl").read_text().splitlines()) == 2  # refused before any row
+    run_leaderboard(board)  # the same physics resumes
+    doc = provenance.read(board.out)
+    assert [r["physics"] for r in doc["runs"]] == [{"physics": "exact", "from": "start"}] * 2
+    # a session from before the field is exact's; another mode is a difference check_resume names
+    now = provenance.provenance(LeaderboardConfig(**{**board.__dict__, "eval": split}), ["Object"])
+    old = {**doc, "runs": [{k: v for k, v in r.items() if k != "physics"} for r in doc["runs"]]}
+    with pytest.raises(ValueError, match="physics: exact from start there, split from start now"):
+        provenance.check_resume(old, now, allow_mixed=False)
