@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from b2ff_gym.jobs import JobPool, run_jobs
+from b2ff_gym.jobs import JobPool, run_jobs, worker_env
 from b2ff_gym.render import render_camera
 from b2ff_gym.suites import get_suite, num_tasks, task_meta
 
@@ -171,20 +171,11 @@ def _done_shards(out: Path, suite: str) -> dict[tuple[int, int, int], dict[str, 
     return res
 
 
-_WORKER_ENV: dict[str, Any] = {}  # one env per worker process, kept while its jobs stay on one task
-
-
 def _worker_env(suite: str, task: int) -> Any:
-    """The worker's env for (suite, task): built once and reused by the next job of the same task (a
-    model build costs 2-5 s; a reset restores the same post-build snapshot, so episodes are unchanged)."""
+    """The worker's env for (suite, task), kept by the next job of the same task (``jobs.worker_env``)."""
     from b2ff_gym.env import B2FFLiberoEnv
 
-    key = (suite, task)
-    if _WORKER_ENV.get("key") != key:
-        if _WORKER_ENV.get("env") is not None:
-            _WORKER_ENV["env"].close()
-        _WORKER_ENV.update(key=key, env=B2FFLiberoEnv(suite, obs_mode="state", task_id=task))
-    return _WORKER_ENV["env"]
+    return worker_env(("demos", suite, task), lambda: B2FFLiberoEnv(suite, obs_mode="state", task_id=task))
 
 
 def _collect_job(job: dict[str, Any]) -> list[dict[str, Any]]:

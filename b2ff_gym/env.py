@@ -26,6 +26,21 @@ from b2ff_gym.suites import (
 )
 
 OBS_MODES = ("rgb+state", "state", "rgb")
+# what B2FFLiberoEnv holds per built task (kept together for ``task_cache``)
+_TASK_FIELDS = (
+    "_raw",
+    "_base_snap",
+    "_task_id",
+    "_meta",
+    "_instruction",
+    "_fixture_xml",
+    "_obj_bodies",
+    "_obj_qpos_addr",
+    "_obj_qvel_addr",
+    "_joint_qpos_addr",
+    "_object_mask",
+    "_articulation_mask",
+)
 STATE_DIM = 16  # eef pos (3), eef quat xyzw (4), gripper qpos (2), joint pos (7)
 
 
@@ -51,6 +66,9 @@ class B2FFLiberoEnv(gym.Env):
             MuJoCo's ``mj_step1`` -> controller -> ``mj_step2``; the same physics and control law, not the
             same bits, ~2x faster; README "Physics"). Snapshots carry the mode, and a snapshot of the
             other mode is refused on restore; :meth:`set_physics` switches a running episode.
+        task_cache: built task models kept (least recently used first out): switching back to a kept
+            task costs a reset instead of a model build (2-5 s), at 0.2-0.4 GB per model. 1: only the
+            current one (a switch closes it).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -75,8 +93,12 @@ class B2FFLiberoEnv(gym.Env):
         failure_step_range: tuple[int, int] | None = None,
         fast_step: bool | None = None,
         physics: str = "exact",
+        task_cache: int = 1,
     ) -> None:
         self.suite = get_suite(suite)
+        if not isinstance(task_cache, int) or task_cache < 1:
+            raise ValueError(f"task_cache {task_cache!r} must be a positive int")
+        self.task_cache = task_cache
         if physics not in PHYSICS:
             raise ValueError(f"physics {physics!r} is not one of {', '.join(PHYSICS)}")
         if obs_mode not in OBS_MODES:
@@ -131,13 +153,23 @@ class B2FFLiberoEnv(gym.Env):
         self._task_id: int | None = None
         self._base_snap: snapshot.SimSnapshot | None = None
         self._episode: dict[str, Any] = {}
+        self._built: dict[int, dict[str, Any]] = {}  # task -> its _TASK_FIELDS, least recently used first
 
     # ------------------------------------------------------------------ task / model
     def _load_task(self, task_id: int) -> None:
         if self._task_id == task_id and self._raw is not None:
             return
-        if self._raw is not None:
-            self._raw.close()
+        kept = self._built.pop(task_id, None)
+        if self._raw is not None:  # kept for a switch back, or closed
+            self._built[self._task_id] = {f: getattr(self, f) for f in _TASK_FIELDS}
+            while len(self._built) > self.task_cache - 1:
+                self._built.pop(next(iter(self._built)))["_raw"].close()
+        if kept is not None:  # every episode starts from the base snapshot: as good as a fresh build
+            for f, v in kept.items():
+                setattr(self, f, v)
+            if self.fast_step:
+                self._raw.env._b2ff_fast_step.set_physics(self.physics)
+            return
         info = _libero.task_info(self.suite.libero_name, task_id)
         h, w = self.camera_size
         self._raw = _libero.make_raw_env(
@@ -351,6 +383,9 @@ class B2FFLiberoEnv(gym.Env):
         return render.render_state(self, state, object_state, solve_ik=solve_ik, ik_iters=ik_iters)
 
     def close(self) -> None:
+        for kept in self._built.values():
+            kept["_raw"].close()
+        self._built.clear()
         if self._raw is not None:
             self._raw.close()
             self._raw = None

@@ -42,6 +42,25 @@ def load_done(path: Path, key: Key) -> dict[Hashable, Row]:
     return done
 
 
+_WORKER_ENVS: dict[Hashable, Any] = {}  # this process's env, kept across its jobs
+
+
+def worker_env(key: Hashable, make: Callable[[], Any]) -> Any:
+    """This worker process's env for ``key``: made once and kept for its next jobs (a model build costs
+    2-5 s; every episode starts from a reset, so a kept env gives the same rows as a new one). Another
+    key closes the kept env first: one env per worker. In-process runs close it when their jobs end."""
+    if key not in _WORKER_ENVS:
+        close_worker_envs()
+        _WORKER_ENVS[key] = make()
+    return _WORKER_ENVS[key]
+
+
+def close_worker_envs() -> None:
+    """Close this process's kept worker envs (``worker_env``)."""
+    while _WORKER_ENVS:
+        _WORKER_ENVS.popitem()[1].close()
+
+
 def _drop_torn_tail(path: Path) -> None:
     """Cut a last line without its newline (a writer killed mid-line), so appended rows stay whole."""
     if not path.exists() or path.stat().st_size == 0:
@@ -79,8 +98,11 @@ class JobPool:
         if self.backend == "ray":
             yield from self._ray(worker, jobs)
         elif self.workers == 1:  # in-process: simplest to debug, no spawn cost
-            for j in jobs:
-                yield worker(j)
+            try:
+                for j in jobs:
+                    yield worker(j)
+            finally:
+                close_worker_envs()
         else:
             self._pool = self._pool or mp.get_context("spawn").Pool(self.workers)
             yield from self._pool.imap_unordered(worker, jobs)

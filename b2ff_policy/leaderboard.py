@@ -46,7 +46,7 @@ import numpy as np
 import tyro
 
 from b2ff_gym.instances import failure_of
-from b2ff_gym.jobs import BACKENDS, load_done, run_jobs
+from b2ff_gym.jobs import BACKENDS, load_done, run_jobs, worker_env
 from b2ff_policy import provenance
 from b2ff_policy.board import TYPES, report, shas, write_markdown
 from b2ff_policy.draws import SEED_DRAWS, noise_label
@@ -103,6 +103,9 @@ class LeaderboardConfig:
         resolve_factory(PolicySpec.parse(self.policy).target)
 
 
+# task models a worker's env keeps (B2FFLiberoEnv task_cache): its jobs come in task order, so a job
+# that starts on the task the last one ended on builds nothing
+TASK_CACHE = 2
 QUICK_TOTAL = 12  # the README main job: about 9 min on 2 cores with four suites
 
 # ``b2ff leaderboard --preset NAME`` (other flags override the preset's values)
@@ -154,7 +157,8 @@ class _Job:
 
 
 def _worker(job: _Job) -> list[dict]:
-    """One env and one policy per job; instances of one task in a row (a task switch rebuilds the model)."""
+    """One policy per job; the env is the worker's, kept across its jobs with its last task models
+    (``jobs.worker_env``, ``TASK_CACHE``); instances of one task in a row."""
     from b2ff_gym.env import B2FFLiberoEnv
     from b2ff_policy.harness import branching_mode, run_instance
     from b2ff_policy.policies import fingerprint
@@ -168,32 +172,30 @@ def _worker(job: _Job) -> list[dict]:
     fp = fingerprint(policy)
     caps = capabilities(policy)
     noise = noise_label(job.config.draw_sigma, job.config.draw_from) if caps.deterministic else SEED_DRAWS
-    env = B2FFLiberoEnv(job.suite, inject=True, physics=job.config.env_physics(), **env_kwargs(policy))
+    kw = {"inject": True, "physics": job.config.env_physics(), "task_cache": TASK_CACHE, **env_kwargs(policy)}
+    env = worker_env(("leaderboard", job.suite, tuple(sorted(kw.items()))), lambda: B2FFLiberoEnv(job.suite, **kw))
     _, how = branching_mode(policy, env, job.config.branching)
     rows: list[dict] = []
-    try:
-        for inst, labels, draws in job.items:
-            got = []
-            for trig, rules in _by_trigger(labels).items():  # one shared prefix per trigger
-                cfg = dataclasses.replace(job.config, rules=rules, trigger=trig)
-                try:
-                    part = run_instance(
-                        env, policy, inst, cfg, want_context=job.want_context and trig == CONTROLLED, draws=draws
-                    )
-                except TransportError as err:  # not a result: marked, left out of the board, rerun on resume
-                    part = transport_rows(inst, rules, draws, cfg.seed, str(err))
-                got += [r | {"rule": rule_label(r["rule"], trig)} for r in part]
-            for r in got:
-                extra = {"draw_noise": noise} if r["draw"] > 0 else {}  # draw 0 has none
-                if job.config.physics_from != "start":
-                    extra["physics_from"] = job.config.physics_from
-                rows.append(
-                    {"policy": label, **r, "policy_sha": fp["sha"], "policy_fingerprint": fp, "branching": how}
-                    | extra
-                    | {"machine": where}
+    for inst, labels, draws in job.items:
+        got = []
+        for trig, rules in _by_trigger(labels).items():  # one shared prefix per trigger
+            cfg = dataclasses.replace(job.config, rules=rules, trigger=trig)
+            try:
+                part = run_instance(
+                    env, policy, inst, cfg, want_context=job.want_context and trig == CONTROLLED, draws=draws
                 )
-    finally:
-        env.close()
+            except TransportError as err:  # not a result: marked, left out of the board, rerun on resume
+                part = transport_rows(inst, rules, draws, cfg.seed, str(err))
+            got += [r | {"rule": rule_label(r["rule"], trig)} for r in part]
+        for r in got:
+            extra = {"draw_noise": noise} if r["draw"] > 0 else {}  # draw 0 has none
+            if job.config.physics_from != "start":
+                extra["physics_from"] = job.config.physics_from
+            rows.append(
+                {"policy": label, **r, "policy_sha": fp["sha"], "policy_fingerprint": fp, "branching": how}
+                | extra
+                | {"machine": where}
+            )
     return rows
 
 

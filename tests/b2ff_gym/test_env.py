@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from b2ff_gym.env import B2FFLiberoEnv
 from b2ff_gym.failures import FAILURE_BINS
 from b2ff_gym.inject import tilt_deg
 from b2ff_gym.instances import load_instances
@@ -325,3 +326,30 @@ def test_rejected_attempts_leave_no_trace(cached_env, tree_equal, monkeypatch):
         assert not f["injected"] and len(f["attempts"]) == 12 and "error" in f
         assert tried[-1][4]["recovery_entry"] is None
         assert tree_equal([t[0] for t in clean], [t[0] for t in tried])
+
+
+def test_task_cache_switches_back_without_a_build_and_the_same_episodes(cached_env, tree_equal):
+    env = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10, task_cache=2).unwrapped
+    fresh = cached_env(GOAL_INJECT, obs_mode="state", action_chunk=10).unwrapped  # task_cache=1: closes on a switch
+    options = {"task_id": TASK, "init_state_id": 3, "failure": {"type": "object_xy", "bin": 1, "step": 40}}
+    acts = _actions(9, 80)
+
+    def episode(e):
+        out = [e.reset(seed=4, options=options)]
+        out += [e.step(acts[k : k + 10]) for k in range(0, 80, 10)]
+        return out, e.snapshot()
+
+    first, snap = episode(env)
+    raw = env.raw_env
+    env.reset(seed=0, options={"task_id": 4, "failure": None})  # a second model, the first kept
+    assert env.raw_env is not raw
+    again, snap2 = episode(env)  # back on TASK: the kept model
+    assert env.raw_env is raw
+    fresh.reset(seed=0, options={"task_id": 4, "failure": None})
+    built, _ = episode(fresh)  # a switch that builds
+    assert tree_equal(first, again) and tree_equal(first, built)
+    assert snap.mj_state.tobytes() == snap2.mj_state.tobytes()
+    env.reset(seed=0, options={"task_id": 5, "failure": None})  # a third: the least recently used (4) is closed
+    assert set(env._built) == {TASK}
+    with pytest.raises(ValueError, match="task_cache 0 must be a positive int"):
+        B2FFLiberoEnv("Goal", task_cache=0)

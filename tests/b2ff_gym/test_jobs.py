@@ -9,7 +9,7 @@ import fake_jobs
 import pytest
 from fake_jobs import fake_job
 
-from b2ff_gym.jobs import JobPool, load_done, run_jobs
+from b2ff_gym.jobs import JobPool, load_done, run_jobs, worker_env
 
 
 def _key(r):
@@ -89,3 +89,27 @@ def test_ray_backend_runs_the_same_rows(tmp_path):
             ray.shutdown()
     assert sorted(k[0] for k in done) == list(range(5))
     assert [r["success"] for _, r in sorted(done.items())] == [True, False, True, False, True]
+
+
+class _Closable:
+    def __init__(self):
+        self.closed = False
+
+    def close(self):
+        self.closed = True
+
+
+_MADE: list[_Closable] = []
+
+
+def _env_job(key: str) -> list[dict]:
+    env = worker_env(key, lambda: _MADE.append(_Closable()) or _MADE[-1])
+    return [{"key": key, "env": id(env)}]
+
+
+def test_worker_env_is_kept_across_jobs_and_closed_on_another_key_and_at_the_end():
+    _MADE.clear()
+    with JobPool(1) as pool:  # in-process: the kept env is closed when the jobs end
+        rows = [r for rs in pool.imap(_env_job, ["a", "a", "b", "b"]) for r in rs]
+    assert rows[0]["env"] == rows[1]["env"] != rows[2]["env"] == rows[3]["env"]
+    assert len(_MADE) == 2 and all(e.closed for e in _MADE)
