@@ -18,6 +18,9 @@ from typing import Any, Protocol, runtime_checkable
 import mujoco
 import numpy as np
 
+from b2ff_gym import npz_tree
+from b2ff_gym.failures import FailureSpec
+
 _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 _OBSERVABLE_FIELDS = ("_time_since_last_sample", "_current_delay", "_current_observed_value", "_sampled")
 _ENV_FIELDS = ("timestep", "cur_time", "done")
@@ -38,6 +41,14 @@ class SimSnapshot:
     # LIBERO places fixtures (stove, cabinet...) by writing model.body_pos / body_quat at reset
     body_pos: np.ndarray | None = None
     body_quat: np.ndarray | None = None
+
+
+# a snapshot is an npz_tree (the recovery-entry cache stores them without pickle); robosuite's history
+# buffers are named, not imported (robosuite loads when an env is made)
+npz_tree.register(SimSnapshot)
+npz_tree.register(FailureSpec)
+for _name in ("RingBuffer", "DeltaBuffer", "DelayBuffer"):
+    npz_tree.register_by_name(f"robosuite.utils.buffers:{_name}")
 
 
 @runtime_checkable

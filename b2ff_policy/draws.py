@@ -58,6 +58,13 @@ class ActionNoise:
         self.draw, self.sigma, self.start = int(draw), float(sigma), start
         self.used = False
 
+    def reaching_prefix(self) -> dict[str, Any]:
+        """What of this draw's noise a prefix up to the trigger can meet (the recovery-entry cache's key):
+        none when it starts at the trigger, else this draw's own."""
+        if self.start == "trigger":
+            return {"noise": "from the trigger"}
+        return {"noise": "from the start", "key": self.key, "draw": self.draw, "sigma": self.sigma}
+
     def active(self, info: dict[str, Any]) -> bool:
         """Whether a chunk run at this decision point is perturbed (in a draw j > 0)."""
         return self.start == "start" or info.get("recovery_entry") is not None

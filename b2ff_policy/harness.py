@@ -33,6 +33,7 @@ from b2ff_gym._libero import PHYSICS
 from b2ff_gym.instances import failure_of
 from b2ff_gym.snapshot import find_snapshotable
 from b2ff_policy.draws import DRAW_FROM, ActionNoise, draw_seed
+from b2ff_policy.entry_cache import Entry, EntryCache, apply_wrapper_state, cacheable, wrapper_state
 from b2ff_policy.protocol import (
     ForesightPolicy,
     Observation,
@@ -81,6 +82,9 @@ class EvalConfig:
     # runs exact and every branch from its recovery entry runs --physics: split validated against exact
     # labels on identical failure states)
     physics_from: str = "start"
+    # the recovery-entry cache's directory (b2ff_policy.entry_cache): each shared prefix is stored once
+    # and every later run of the same instance, policy and protocol branches from it (None: off)
+    entry_cache: str | None = None
 
     def env_physics(self) -> str:
         """The physics an env for this config is made with (the prefix's, with ``physics_from=trigger``)."""
@@ -371,15 +375,27 @@ def _branched(
     otherwise (``draw_from=start``, seed draws, a trigger later than the injection) each draw runs its own."""
     bound = {"policy": policy, "suite": instance.get("suite")}
     cache: dict[tuple[int, int], _Run] = {}  # (draw, candidate position in C_f) -> its branch
+    use_cache = config.entry_cache and cacheable(config) is None  # a stateful trigger runs its prefixes
+    entries = EntryCache(config.entry_cache, policy, config, env) if use_cache else None
     shared: _Prefix | None = None
     rows: list[dict[str, Any]] = []
     for d in draws:
         if shared is not None:
             pre, fresh = shared, False
         else:
-            pre, fresh = _prefix(env, policy, instance, config, bound, d), True
-            if d.noise is not None and not d.noise.used:
-                shared = pre  # no draw perturbs this prefix: every draw starts from its snapshot
+            hit = entries.get(instance, d) if entries is not None else None
+            if hit is not None:
+                pre, fresh = _cached_prefix(env, policy, instance, config, bound, d, hit), False
+                if hit.shared:
+                    shared = pre
+            else:
+                pre, fresh = _prefix(env, policy, instance, config, bound, d), True
+                reusable = d.noise is not None and not d.noise.used
+                if reusable:
+                    shared = pre  # no draw perturbs this prefix: every draw starts from its snapshot
+                if entries is not None and (reusable or d.noise is None or d.noise.start == "start"):
+                    entry = Entry(pre.snap, pre.ep, wrapper_state(pre.w0), pre.new_sim_steps, pre.seconds, reusable)
+                    entries.put(instance, d, entry)
         rows += _draw_rows(env, instance, config, rules, want_context, d, pre, fresh, cache)
     return rows
 
@@ -393,6 +409,7 @@ class _Prefix:
     snap: Any  # None when the episode ended before the trigger fired
     new_sim_steps: int
     seconds: float
+    cached: bool = False  # from the recovery-entry cache (nothing of it ran in this call)
 
 
 def _prefix(env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, bound: dict, d: _Draw) -> _Prefix:
@@ -407,6 +424,21 @@ def _prefix(env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfi
         _set_physics(senv, config.physics)
     snap = senv.snapshot() if pre.paused else None
     return _Prefix(w0, pre, snap, pre.new_sim_steps, time.perf_counter() - t0)
+
+
+def _cached_prefix(
+    env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, bound: dict, d: _Draw, hit: Entry
+) -> _Prefix:
+    """The prefix from the recovery-entry cache: the env and the wrapper (with the policy) reset exactly as
+    the prefix began, then the wrapper's state at its end put back; branches restore ``hit.snap``."""
+    w0 = RecoveryWrapper(policy, NoFix(), config.make_trigger(bound), config.recovery, trace=config.trace)
+    if config.physics_from == "trigger":
+        _set_physics(find_snapshotable(env), "exact")
+    reset_episode(env, w0, instance, config.seed, d.policy_seed)
+    apply_wrapper_state(w0, hit.wrapper)
+    if hit.snap is not None and config.physics_from == "trigger":
+        _set_physics(find_snapshotable(env), config.physics)
+    return _Prefix(w0, hit.ep, hit.snap, hit.new_sim_steps, 0.0, cached=True)
 
 
 def _set_physics(env: Any, physics: str) -> None:
@@ -429,7 +461,7 @@ def _draw_rows(
 ) -> list[dict]:
     """One draw's rows from its prefix; a ``fresh`` prefix's steps and time count on its first row."""
     seed = config.seed
-    common = {"branched": True, "prefix_sim_steps": pre.new_sim_steps}
+    common = {"branched": True, "prefix_sim_steps": pre.new_sim_steps} | ({"entry_cached": True} if pre.cached else {})
     prefix = pre.new_sim_steps if fresh else 0
     if pre.snap is None:  # the episode ended before the trigger fired: every rule's episode is this one
         run = _run(pre.ep, pre.w0, 0.0)

@@ -57,6 +57,10 @@ from b2ff_policy.runs import machine, one_torch_thread, row_key
 from b2ff_policy.trace import TRACE_FILE, write_trace
 from b2ff_policy.triggers import CONTROLLED, parse_rule_label, rule_label
 
+# where boards and label runs keep their recovery entries by default (b2ff_policy.entry_cache):
+# shared between runs, since an entry's key says exactly which prefix it is
+ENTRY_CACHE = "runs/entry_cache"
+
 
 @dataclasses.dataclass(frozen=True)
 class LeaderboardConfig:
@@ -78,7 +82,8 @@ class LeaderboardConfig:
     # instances per suite, balanced over failure types; 0: the whole split (150 on test);
     # None: quick, 12 in all split over the suites
     n: int | None = None
-    eval: Annotated[EvalConfig, tyro.conf.arg(name="")] = EvalConfig()  # rules, trigger, seed, M, Delta, W
+    # rules, trigger, seed, M, Delta, W; the recovery-entry cache on by default
+    eval: Annotated[EvalConfig, tyro.conf.arg(name="")] = EvalConfig(entry_cache=ENTRY_CACHE)
     workers: int = 2  # processes, one env each
     backend: str = "process"  # process | ray
     qualitative: int = 1  # instances per suite shown as a bank filmstrip + MP4s (0: none)

@@ -72,6 +72,8 @@ def _board(out: Path, n: int, workers: int, code: Path | None) -> tuple[list[dic
     shutil.rmtree(out, ignore_errors=True)
     cmd = [str(Path(sys.executable).with_name("b2ff")), "leaderboard", "--n", str(n), "--qualitative", "0"]
     cmd += ["--workers", str(workers), "--out", str(out)]
+    if code is None:  # a cold recovery-entry cache (older code has none)
+        cmd += ["--entry-cache", str(out / "entry_cache")]
     _run(cmd, code)
     return _rows(out / "episodes.jsonl"), cmd
 

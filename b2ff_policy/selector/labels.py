@@ -25,7 +25,7 @@ from typing import Annotated, Any
 import tyro
 
 from b2ff_policy.harness import EvalConfig
-from b2ff_policy.leaderboard import LeaderboardConfig
+from b2ff_policy.leaderboard import ENTRY_CACHE, LeaderboardConfig
 from b2ff_policy.provenance import LABELS_SCHEMA, schema_comment
 
 LABEL_RULES = ("no-fix", "oracle")
@@ -40,7 +40,7 @@ class LabelsConfig:
         split="train",
         n=0,
         qualitative=0,
-        eval=EvalConfig(rules=LABEL_RULES),
+        eval=EvalConfig(rules=LABEL_RULES, entry_cache=ENTRY_CACHE),
         out=Path("runs/labels/train"),
         oracle_draws=True,
     )

@@ -137,3 +137,33 @@ def test_physics_options_are_checked_before_running():
     with pytest.raises(TypeError, match="has no set_physics"):
         cfg = EvalConfig(rules=("no-fix",), physics="split", physics_from="trigger")
         run_instance(FakeInjectEnv(), DeterministicFake(), fake_instance(), cfg)
+
+
+TIMING = ("seconds", "policy_seconds", "bank_seconds", "select_seconds", "new_sim_steps")
+
+
+def _outcomes(rows):
+    return [{k: v for k, v in r.items() if k not in (*TIMING, "entry_cached", "_context")} for r in rows]
+
+
+@pytest.mark.parametrize("draw_from", ["trigger", "start"])
+def test_entry_cache_gives_the_same_rows_bit_for_bit(tmp_path, draw_from):
+    rules = ("no-fix", "fixed-near", "random", ORACLE)
+    plain = EvalConfig(rules=rules, draws=3, draw_sigma=0.05, draw_from=draw_from, seed=1)
+    cached = EvalConfig(**{**plain.__dict__, "entry_cache": str(tmp_path)})
+    want = run_instance(_env(), DeterministicFake(), fake_instance(), plain, want_context=True)
+    first = run_instance(_env(), DeterministicFake(), fake_instance(), cached, want_context=True)
+    assert len(list(tmp_path.glob("*.json"))) == len(list(tmp_path.glob("*.npz")))  # a manifest per entry
+    assert len(list(tmp_path.glob("*.npz"))) == (1 if draw_from == "trigger" else 3)  # one prefix per own noise
+    again = run_instance(_env(), DeterministicFake(), fake_instance(), cached, want_context=True)
+    for rows in (first, again):
+        assert _outcomes(rows) == _outcomes(want)
+        for a, b in zip(rows, want, strict=True):
+            if "_context" in b:
+                for k in b["_context"]:
+                    assert np.asarray(a["_context"][k]).tobytes() == np.asarray(b["_context"][k]).tobytes(), k
+    assert not any(r.get("entry_cached") for r in first) and all(r["entry_cached"] for r in again)
+    assert sum(r["new_sim_steps"] for r in again) < sum(r["new_sim_steps"] for r in want)  # no prefix ran
+    # another protocol is another key: nothing is reused across it
+    other = EvalConfig(**{**cached.__dict__, "seed": 2})
+    assert not any(r.get("entry_cached") for r in run_instance(_env(), DeterministicFake(), fake_instance(), other))
