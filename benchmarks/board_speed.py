@@ -123,7 +123,8 @@ def report(args: argparse.Namespace, walls: dict) -> str:
         f"| labels wall s ({e['label_pairs']} instance-draws) | {h(e['labels_wall'])} | {h(s['labels_wall'])} | "
         + (f"{s['labels_wall'] / e['labels_wall']:.2f} |" if e["labels_wall"] and s["labels_wall"] else "- |"),
         f"| label instance-draws per hour (episode time, 1 worker) | "
-        f"{3600 * e['label_pairs'] / e['labels_episode_s']:.0f} | {3600 * s['label_pairs'] / s['labels_episode_s']:.0f} | "
+        f"{3600 * e['label_pairs'] / e['labels_episode_s']:.0f} | "
+        f"{3600 * s['label_pairs'] / s['labels_episode_s']:.0f} | "
         f"{e['labels_episode_s'] / s['labels_episode_s']:.2f}x |",
         f"| projected full test board, K = {PROJECT_K}, oracle on a third: episode-hours | "
         f"{e['projection_s'] / 3600:.1f} | {s['projection_s'] / 3600:.1f} | "
