@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from b2ff_gym._libero import PHYSICS
 from b2ff_gym.jobs import load_done, run_jobs
 from b2ff_policy.online.calibration import CalibrationConfig, calibrate_suite, save
 from b2ff_policy.online.metrics import Trajectory
@@ -37,6 +38,9 @@ class CalibrateTriggerConfig:
     runs: Path = Path("runs/trigger_calibration/rollouts.jsonl")  # the rollouts (resumable)
     out: Path = Path("runs/trigger_calibration/calibration")  # the calibration dir (other suites there are kept)
     calibration: CalibrationConfig = CalibrationConfig()
+    # the simulator's physics: exact (bitwise LIBERO's) | split (~2x faster, not the same bits: README
+    # "Physics"); a calibration is used on boards of either, and records which it was made on
+    physics: str = "exact"
 
 
 class _Record(EpisodeHooks):
@@ -59,16 +63,16 @@ def rollout_options(task: int, r: int) -> dict[str, Any]:
     return {"task_id": task, "placement_seed": CALIBRATION_SEED_BASE + r}
 
 
-def _run_task(job: tuple[str, str, int, list[int]]) -> list[dict[str, Any]]:
+def _run_task(job: tuple[str, str, int, list[int], str]) -> list[dict[str, Any]]:
     from b2ff_gym.env import B2FFLiberoEnv
     from b2ff_policy.policies import PolicySpec, fingerprint, make_policy
     from b2ff_policy.protocol import env_kwargs
     from b2ff_policy.runs import one_torch_thread
 
     one_torch_thread()
-    spec, suite, task, rs = job
+    spec, suite, task, rs, physics = job
     policy = make_policy(spec, suite)
-    env = B2FFLiberoEnv(suite, task_id=task, **env_kwargs(policy))
+    env = B2FFLiberoEnv(suite, task_id=task, physics=physics, **env_kwargs(policy))
     check_chunk_length(env, policy)
     runner = as_policy(policy)
     rows = []
@@ -91,6 +95,7 @@ def _run_task(job: tuple[str, str, int, list[int]]) -> list[dict[str, Any]]:
                 "states": np.round(np.stack(rec.states), 6).tolist(),
                 "chunks": np.round(np.stack(rec.chunks), 6).tolist() if rec.chunks else [],
                 "seconds": round(time.perf_counter() - t0, 3),
+                "physics": physics,
             }
         )
     env.close()
@@ -119,13 +124,20 @@ def calibrate_trigger(cfg: CalibrateTriggerConfig) -> Path:
         raise ValueError(f"rollouts must be >= folds ({cfg.calibration.folds}), got {cfg.rollouts}")
     spec = PolicySpec.parse(cfg.policy)
     resolve_factory(spec.target)  # an unknown policy fails here, not in every worker
+    if cfg.physics not in PHYSICS:
+        raise ValueError(f"physics {cfg.physics!r} is not one of {', '.join(PHYSICS)}")
     done = load_done(cfg.runs, _key)
+    other = sorted({r.get("physics", "exact") for r in done.values()} - {cfg.physics})
+    if other:
+        raise ValueError(
+            f"{cfg.runs} holds rollouts made with physics={other[0]}, not {cfg.physics}: use another --runs file"
+        )
     jobs = []
     for s in cfg.suites:
         name = get_suite(s).name
         for t in range(num_tasks(name)):
             todo = [r for r in range(cfg.rollouts) if (spec.label(name), name, t, r) not in done]
-            jobs += [(cfg.policy, name, t, todo[k : k + 4]) for k in range(0, len(todo), 4)]
+            jobs += [(cfg.policy, name, t, todo[k : k + 4], cfg.physics) for k in range(0, len(todo), 4)]
     total = sum(len(j[3]) for j in jobs)
     ok = lambda rows: {"ok": sum(r["success"] for r in rows), "failed": sum(not r["success"] for r in rows)}  # noqa: E731
     run_jobs(
@@ -165,6 +177,7 @@ def calibrate_trigger(cfg: CalibrateTriggerConfig) -> Path:
             "successful": len(trajs),
             "rollouts_file": str(cfg.runs),
             "rollouts_sha": digest,
+            "physics": cfg.physics,
             "command": " ".join(sys.argv),
         }
         cal = calibrate_suite(name, trajs, cfg.calibration, meta)

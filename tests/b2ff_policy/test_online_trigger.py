@@ -357,7 +357,7 @@ def test_calibration_rollouts_start_from_sampled_placements_only(monkeypatch, tm
 
     monkeypatch.setattr(b2ff_gym.env, "B2FFLiberoEnv", Env)
     monkeypatch.setattr(b2ff_policy.policies, "make_policy", lambda spec, suite: DeterministicFake())
-    rows = collect._run_task(("fake", "Object", 3, [0, 1, 2]))
+    rows = collect._run_task(("fake", "Object", 3, [0, 1, 2], "exact"))
     assert seen == [{"task_id": 3, "placement_seed": collect.CALIBRATION_SEED_BASE + r} for r in range(3)]
     assert all(len(r["states"]) == len(r["chunks"]) + 1 for r in rows)
     from b2ff_gym.demos import PLACEMENT_SEED_BASE
