@@ -1,10 +1,11 @@
-"""Simulation speed: raw LIBERO, ``B2FFLiberoEnv`` on LIBERO's step, and on the fast step (``b2ff_gym.fast_step``).
+"""Simulation speed: raw LIBERO, ``B2FFLiberoEnv`` on LIBERO's step, and on the fast step (exact and split).
 
     .venv/bin/python benchmarks/env_speed.py [--steps 300] [--suite Goal --task 1] [--out runs/bench/env_speed.json]
 
 All rows run in one process, one after the other, on the same actions (seeded Gaussian, random gripper):
 
   state step   raw LIBERO ControlEnv (its own step, no renderer) | B2FFLiberoEnv(fast_step=False) | fast
+               (physics="exact", bitwise LIBERO's) | fast with physics="split"
   physics      pure ``mj_step`` x substeps, from the states the fast run visited (same scene, same trajectory):
                the ratio step time / physics is how close a step is to its physics
   rgb step     per-step rgb+state (2 cameras, 128 px): LIBERO's step vs fast
@@ -60,10 +61,18 @@ def _time_raw(libero_name: str, task: int, actions: np.ndarray) -> float:
 
 
 def _time_env(
-    suite: str, task: int, actions: np.ndarray, *, fast: bool, obs_mode: str, chunk: int | None, record: bool = False
+    suite: str,
+    task: int,
+    actions: np.ndarray,
+    *,
+    fast: bool,
+    obs_mode: str,
+    chunk: int | None,
+    record: bool = False,
+    physics: str = "exact",
 ) -> dict:
     """s per sim step of B2FFLiberoEnv, s per reset, and (``record``) the MuJoCo state before each step."""
-    env = B2FFLiberoEnv(suite, obs_mode=obs_mode, action_chunk=chunk, horizon=100_000, fast_step=fast)
+    env = B2FFLiberoEnv(suite, obs_mode=obs_mode, action_chunk=chunk, horizon=100_000, fast_step=fast, physics=physics)
     env.reset(seed=0, options={"task_id": task, "init_state_id": 0})
     model, data = env.raw_env.env.sim.model._model, env.raw_env.env.sim.data._data
     for b in actions[:2]:
@@ -114,27 +123,36 @@ def main() -> None:
     acts = _actions(n)
     # state rows: --repeats rounds, interleaved (raw, LIBERO's step, fast), the median of each (a shared
     # machine's load drifts between rows)
-    runs: dict[str, list] = {"raw": [], "slow": [], "fast": []}
+    runs: dict[str, list] = {"raw": [], "slow": [], "fast": [], "split": []}
     for _ in range(args.repeats):
         runs["raw"].append(_time_raw(suite.libero_name, args.task, acts))
         runs["slow"].append(_time_env(suite.name, args.task, acts, fast=False, obs_mode="state", chunk=None))
         fast_run = _time_env(suite.name, args.task, acts, fast=True, obs_mode="state", chunk=None, record=True)
         runs["fast"].append(fast_run)
+        kw = {"fast": True, "obs_mode": "state", "chunk": None, "physics": "split"}
+        runs["split"].append(_time_env(suite.name, args.task, acts, **kw))
     raw_s = float(np.median(runs["raw"]))
     slow = {k: float(np.median([r[k] for r in runs["slow"]])) for k in ("step_s", "reset_s")}
     fast = {k: float(np.median([r[k] for r in runs["fast"]])) for k in ("step_s", "reset_s", "physics_s")}
     fast["n_substeps"] = runs["fast"][0]["n_substeps"]
+    split = {k: float(np.median([r[k] for r in runs["split"]])) for k in ("step_s", "reset_s")}
     phys = fast["physics_s"]
-    rgb = {f: _time_env(suite.name, args.task, acts[:n_rgb], fast=f, obs_mode="rgb+state", chunk=None) for f in (0, 1)}
-    chunk = {
-        f: _time_env(suite.name, args.task, _actions(n, 10), fast=f, obs_mode="rgb+state", chunk=10) for f in (0, 1)
+    modes = {"slow": (False, "exact"), "fast": (True, "exact"), "split": (True, "split")}
+    rgb = {
+        m: _time_env(suite.name, args.task, acts[:n_rgb], fast=f, obs_mode="rgb+state", chunk=None, physics=ph)
+        for m, (f, ph) in modes.items()
     }
+    chunk = {
+        m: _time_env(suite.name, args.task, _actions(n, 10), fast=f, obs_mode="rgb+state", chunk=10, physics=ph)
+        for m, (f, ph) in modes.items()
+    }
+    nan = float("nan")
     rows = [
-        ("state steps/s", 1 / raw_s, 1 / slow["step_s"], 1 / fast["step_s"]),
-        ("state step / physics", raw_s / phys, slow["step_s"] / phys, fast["step_s"] / phys),
-        ("rgb per-step steps/s", float("nan"), 1 / rgb[0]["step_s"], 1 / rgb[1]["step_s"]),
-        ("rgb chunk L=10 steps/s", float("nan"), 1 / chunk[0]["step_s"], 1 / chunk[1]["step_s"]),
-        ("reset (s)", float("nan"), slow["reset_s"], fast["reset_s"]),
+        ("state steps/s", 1 / raw_s, 1 / slow["step_s"], 1 / fast["step_s"], 1 / split["step_s"]),
+        ("state step / physics", raw_s / phys, slow["step_s"] / phys, fast["step_s"] / phys, split["step_s"] / phys),
+        ("rgb per-step steps/s", nan, *(1 / rgb[m]["step_s"] for m in modes)),
+        ("rgb chunk L=10 steps/s", nan, *(1 / chunk[m]["step_s"] for m in modes)),
+        ("reset (s)", nan, slow["reset_s"], fast["reset_s"], split["reset_s"]),
     ]
     head = (
         f"mujoco {mujoco.__version__}, numpy {np.__version__}, python {platform.python_version()}, "
@@ -145,13 +163,17 @@ def main() -> None:
     lines = [
         head,
         "",
-        "| measure | raw LIBERO | B2FFLiberoEnv, LIBERO's step | B2FFLiberoEnv, fast step | fast / LIBERO's step |",
-        "|---|---|---|---|---|",
+        "| measure | raw LIBERO | B2FFLiberoEnv, LIBERO's step | fast step, exact | fast step, split "
+        "| exact / LIBERO's step | split / exact |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for name, r, s, f in rows:
-        ratio = s / f if "reset" in name or "physics" in name else f / s
-        lines.append(f"| {name} | {r:.3f} | {s:.3f} | {f:.3f} | {ratio:.2f}x |")
-    lines.append(f"\nfast vs raw LIBERO (state): {raw_s / fast['step_s']:.2f}x")
+    for name, r, s, f, sp in rows:
+        inverse = "reset" in name or "physics" in name
+        ratio, ratio2 = (s / f, f / sp) if inverse else (f / s, sp / f)
+        lines.append(f"| {name} | {r:.3f} | {s:.3f} | {f:.3f} | {sp:.3f} | {ratio:.2f}x | {ratio2:.2f}x |")
+    lines.append(
+        f"\nfast vs raw LIBERO (state): exact {raw_s / fast['step_s']:.2f}x, split {raw_s / split['step_s']:.2f}x"
+    )
     print("\n".join(lines))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(
@@ -163,7 +185,9 @@ def main() -> None:
                 "suite": suite.name,
                 "task": args.task,
                 "physics_s_per_step": phys,
-                "rows": [{"measure": r[0], "raw": r[1], "libero_step": r[2], "fast_step": r[3]} for r in rows],
+                "rows": [
+                    {"measure": r[0], "raw": r[1], "libero_step": r[2], "fast_step": r[3], "split": r[4]} for r in rows
+                ],
             },
             indent=2,
         )
