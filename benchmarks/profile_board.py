@@ -246,6 +246,24 @@ def per_substep(env, states: list[np.ndarray]) -> dict[str, float]:
     return res
 
 
+def task_switches(suite: str, physics: str, n: int = 4) -> dict[str, float]:
+    """Median seconds of a reset that switches between two tasks: a model build (``task_cache=1``), and
+    back to a kept model (``task_cache=2``)."""
+    out = {}
+    for cache in (1, 2):
+        env = B2FFLiberoEnv(suite, obs_mode="state", physics=physics, task_cache=cache)
+        env.reset(seed=0, options={"task_id": 0, "init_state_id": 0})
+        env.reset(seed=0, options={"task_id": 1, "init_state_id": 0})
+        times = []
+        for k in range(n):
+            t = time.perf_counter()
+            env.reset(seed=0, options={"task_id": k % 2, "init_state_id": 0})
+            times.append(time.perf_counter() - t)
+        env.close()
+        out["build (task_cache=1)" if cache == 1 else "kept model (task_cache=2)"] = float(np.median(times))
+    return out
+
+
 def worker_start(suite: str) -> dict[str, float]:
     """A fresh process: imports, the reference policy, the env and its first task model."""
     code = f"""
@@ -291,7 +309,7 @@ def _record_states(env, policy, inst: dict, n: int) -> list[np.ndarray]:
     return states
 
 
-def _table(results: dict, micro: dict, start: dict, args: argparse.Namespace) -> str:
+def _table(results: dict, micro: dict, start: dict, args: argparse.Namespace, switch: dict) -> str:
     modes = list(results)
     lines = [
         f"Suite {args.suite}; board instances {', '.join(f'`{i}`' for i in args.board_instances)} (one per failure "
@@ -344,6 +362,8 @@ def _table(results: dict, micro: dict, start: dict, args: argparse.Namespace) ->
             f"- {m}: {per:.0f} μs of board wall per substep ({per / pure:.2f}x pure physics), everything included."
         )
     lines += ["", "Worker start (a fresh process): " + ", ".join(f"{k} {v:.2f} s" for k, v in start.items()) + "."]
+    lines += ["", "Task switch (a reset onto the other of two tasks, median of 4): " + ", ".join(
+        f"{k} {v:.2f} s" for k, v in switch.items()) + "."]  # fmt: skip
     return "\n".join(lines)
 
 
@@ -374,10 +394,13 @@ def main() -> None:
             env.close()
     assert env is not None
     micro = per_substep(env, _record_states(env, policy, board_insts[0], args.states))
+    env.close()
     start = worker_start(args.suite)
+    switch = task_switches(args.suite, args.physics[-1])
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"runs": results, "per_substep_us": micro, "worker_start": start}, indent=1))
-    show("profile", _table(results, micro, start, args), args.publish)
+    doc = {"runs": results, "per_substep_us": micro, "worker_start": start, "task_switch_s": switch}
+    args.out.write_text(json.dumps(doc, indent=1))
+    show("profile", _table(results, micro, start, args, switch), args.publish)
 
 
 if __name__ == "__main__":
