@@ -1,4 +1,4 @@
-"""A faster LIBERO / robosuite control step that is bitwise identical to LIBERO's own.
+"""A faster LIBERO / robosuite control step: bitwise identical to LIBERO's own (``exact``), or ``split``.
 
 One robosuite control step (``MujocoEnv.step``, 25 substeps at 20 Hz) runs, per substep,
 ``sim.forward()``, the controller's ``update()`` (a second ``sim.forward()``), then ``mj_step`` (a third
@@ -37,6 +37,16 @@ bits, and leaves LIBERO's classes untouched (raw LIBERO stays available for comp
   only on the substeps where they sample or wrap; before that, and at the end of the step, every timer
   is set to the float it would have reached by the same sequence of additions, so ``snapshot()`` sees
   exactly LIBERO's timers. A group that is not uniform uses robosuite's loop on every substep.
+
+``physics="split"`` (:meth:`FastStep.set_physics`) drops bitwise identity for one forward per substep:
+``mj_step1`` (position and velocity stages) -> the controller on them -> ``mj_step2`` (actuation, the
+constraint solve, integration), MuJoCo's documented pattern for a controller. The controller's own
+forward becomes none, and between policy steps robosuite's OSC law, the torque limits and the Panda
+gripper's ramp run as one compiled call (:mod:`b2ff_gym.osc`); policy steps run robosuite's own
+``control``. The physics and the control law are the same; the bits differ where exact's extra solves
+moved the solver's warm start (``tests/b2ff_gym/test_split_step.py`` bounds each difference). Integrators
+without the split (RK4) refuse it. Injections, restores and ``set_init_state`` call ``sim.forward``
+outside a substep and keep full forwards.
 
 Nothing is cached across calls of ``step`` except the per-model constants, and those are bound to the
 controller and sim objects they were read from: robosuite builds a new controller on every reset (and a
