@@ -2,8 +2,9 @@
 
     b2ff collect-labels --n 40 --draws 4 --physics split --physics-from trigger --out runs/labels/split_val
     b2ff collect-labels --n 70 --draws 2 --physics split --physics-from trigger --out runs/labels/split_val
+    b2ff leaderboard --split standard --n 200 --rules no-fix --physics split --qualitative 0 --out runs/nominal_split
     python benchmarks/split_validation.py [--exact benchmarks/data/labels/train_draws] \\
-        [--split runs/labels/split_val] [--publish]
+        [--split runs/labels/split_val] [--nominal-split runs/nominal_split] [--publish]
 
 The split arm branches from the *exact* recovery-entry snapshot (``--physics-from trigger``: the prefix, the
 injection and the instance pairing are exact's), so the two arms differ only in the physics after it. The
@@ -16,6 +17,9 @@ whole label vector is compared: ``no-fix`` and each candidate offset of C_f (the
 * **Disagreement**: on the same (instance, draw) split's outcomes disagree with exact's in some share of
   the entries; exact disagrees with itself across draws in some share. The excess (split-vs-exact minus
   exact's draw-to-draw, per instance) must have a 95 % upper bound (one-sided) below 3 points.
+
+* **Nominal success**: with ``--nominal-split``, standard LIBERO (no failure) under split from reset against
+  the committed exact standard board, ``no-fix`` on the same init states, within +-3 per suite.
 
 Applied magnitudes are the same in both arms by construction here (the injection ran exact); a split run
 from reset (``--physics-from start``) is what checks them.
@@ -139,10 +143,32 @@ def disagreement(insts: dict, suites: list[str]) -> list[str]:
     return lines
 
 
+def nominal(exact_rows: list[dict], split_rows: list[dict]) -> list[str]:
+    """Standard LIBERO (no failure), ``no-fix`` on the same init states: split minus exact per suite."""
+    ex = {r["instance"]: (r["suite"], bool(r["success"])) for r in exact_rows if r["rule"] == "no-fix"}
+    sp = {r["instance"]: bool(r["success"]) for r in split_rows if r["rule"] == "no-fix"}
+    common = sorted(set(ex) & set(sp))
+    lines = ["| suite | episodes | exact | split | split - exact [90 %] |", "|---|---|---|---|---|"]
+    for s in [*SUITES, "all"]:
+        ids = [i for i in common if s in ("all", ex[i][0])]
+        if not ids:
+            continue
+        d = [float(sp[i]) - float(ex[i][1]) for i in ids]
+        m, lo, hi, ok = _tost(d, POOLED_MARGIN)
+        lines.append(
+            f"| {s} | {len(ids)} | {100 * np.mean([ex[i][1] for i in ids]):.1f} | "
+            f"{100 * np.mean([sp[i] for i in ids]):.1f} | {100 * m:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] "
+            f"{'✓' if ok else '✗'} |"
+        )
+    return lines
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--exact", type=Path, default=Path("benchmarks/data/labels/train_draws"))
     p.add_argument("--split", type=Path, default=Path("runs/labels/split_val"))
+    p.add_argument("--nominal-exact", type=Path, default=Path("benchmarks/data/boards/table1_standard_strict"))
+    p.add_argument("--nominal-split", type=Path, default=None, help="a `--split standard --physics split` board")
     p.add_argument("--publish", action="store_true")
     args = p.parse_args()
     exact_rows, split_rows = _rows(args.exact), _rows(args.split)
@@ -170,6 +196,14 @@ def main() -> None:
         "",
         *disagreement(insts, suites),
     ]
+    if args.nominal_split is not None:
+        lines += [
+            "",
+            f"Nominal success (standard LIBERO, `no-fix`, the same init states): exact `{args.nominal_exact}`, "
+            f"split `{args.nominal_split}`; ✓: the 90 % paired bootstrap interval within ±{100 * POOLED_MARGIN:.0f}:",
+            "",
+            *nominal(_rows(args.nominal_exact), _rows(args.nominal_split)),
+        ]
     show("split_validation", "\n".join(lines), args.publish)
 
 
