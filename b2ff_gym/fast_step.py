@@ -453,17 +453,19 @@ def _osc_holder(robot: Any, kin: _Kinematics, torque_limits: tuple[np.ndarray, n
         step = np.array([-1.0, 1.0]) * gripper.speed * np.sign(action[cdim:])
         gripper.current_action = np.array(gripper.current_action, np.float64)  # advanced in place below
         goal = tuple(np.ascontiguousarray(x, np.float64) for x in (c.goal_pos, c.goal_ori, c.kp, c.kd, c.initial_joint))
-        uncoupling = bool(c.uncoupling)
-        current = gripper.current_action
+        # MuJoCo's arrays are views of mjData's buffers, which mj_step1 rewrites in place: bound once
+        args = (
+            kin.full_m, kin.jacp, kin.jacr, data.qpos, data.qvel, data.qfrc_bias, qpos_index, qvel_index,
+            data.site_xpos[sid], data.site_xmat[sid].reshape(3, 3), *goal, bool(c.uncoupling), low, high,
+            data.ctrl, arm_idx, grip_idx, bias, weight, gripper.current_action, step,
+        )  # fmt: skip
+        model, jacp, jacr, full_inertia = kin.model, kin.jacp, kin.jacr, kin.full_inertia
+        jac_site = mujoco.mj_jacSite
 
         def hold() -> None:
-            kin.jacobians()
-            kin.full_inertia()
-            robot.torques = osc_hold(
-                kin.full_m, kin.jacp, kin.jacr, data.qpos, data.qvel, data.qfrc_bias, qpos_index, qvel_index,
-                data.site_xpos[sid], data.site_xmat[sid].reshape(3, 3), *goal, uncoupling, low, high,
-                data.ctrl, arm_idx, grip_idx, bias, weight, current, step,
-            )  # fmt: skip
+            jac_site(model, data, jacp, jacr, sid)
+            full_inertia()
+            robot.torques = osc_hold(*args)
             c.new_update = True
 
         return hold
