@@ -58,7 +58,7 @@ CATEGORIES: list[tuple[str, object]] = [
     ("MuJoCo mj_step2 (acceleration, integration)", lambda f, n: n == "mj_step2"),
     ("MuJoCo mj_step (a full step)", lambda f, n: n == "mj_step"),
     ("MuJoCo kinematics for the controller (jacSite, fullM)", lambda f, n: n in ("mj_jacSite", "mj_fullM")),
-    ("MuJoCo other calls", lambda f, n: f.startswith("mujoco")),
+    ("MuJoCo other calls (mostly the model compile of a task switch)", lambda f, n: f.startswith("mujoco")),
     (
         "controller maths (OSC, gripper)",
         lambda f, n: (
