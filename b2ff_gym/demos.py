@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from b2ff_gym._libero import PHYSICS
 from b2ff_gym.jobs import JobPool, run_jobs, worker_env
 from b2ff_gym.render import render_camera
 from b2ff_gym.suites import get_suite, num_tasks, task_meta
@@ -50,6 +51,9 @@ class CollectConfig:
     # "init-states": LIBERO's 50 standard init states (the evaluation ones); "sampled": fresh placements
     # from LIBERO's own samplers (placement seed = PLACEMENT_SEED_BASE + slot), so the 50 stay held out
     placements: str = "init-states"
+    # the simulator's physics: exact (bitwise LIBERO's) | split (~2x faster, not the same bits: README
+    # "Physics"); the demo file records it
+    physics: str = "exact"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,16 +175,20 @@ def _done_shards(out: Path, suite: str) -> dict[tuple[int, int, int], dict[str, 
     return res
 
 
-def _worker_env(suite: str, task: int) -> Any:
+def _worker_env(suite: str, task: int, physics: str = "exact") -> Any:
     """The worker's env for (suite, task), kept by the next job of the same task (``jobs.worker_env``)."""
     from b2ff_gym.env import B2FFLiberoEnv
 
-    return worker_env(("demos", suite, task), lambda: B2FFLiberoEnv(suite, obs_mode="state", task_id=task))
+    def make() -> Any:
+        return B2FFLiberoEnv(suite, obs_mode="state", task_id=task, physics=physics)
+
+    return worker_env(("demos", suite, task, physics), make)
 
 
 def _collect_job(job: dict[str, Any]) -> list[dict[str, Any]]:
     suite, task, out = job["suite"], job["task_id"], Path(job["out"])
-    env = _worker_env(suite, task)
+    physics = job.get("physics", "exact")
+    env = _worker_env(suite, task, physics)
     d = shard_dir(out, suite)
     d.mkdir(parents=True, exist_ok=True)
     summaries = []
@@ -198,6 +206,7 @@ def _collect_job(job: dict[str, Any]) -> list[dict[str, Any]]:
             "task_id": task,
             "init_state_id": init_id,
             "attempt": attempt,
+            "physics": physics,
             "noise_std": noise,
             "seed": seed,
             "placement_seed": pseed,  # None: init_state_id is one of LIBERO's standard init states
@@ -232,6 +241,8 @@ def _plan_attempts(
     """
     if cfg.placements not in PLACEMENTS:
         raise ValueError(f"placements {cfg.placements!r} is not one of {', '.join(PLACEMENTS)}")
+    if cfg.physics not in PHYSICS:
+        raise ValueError(f"physics {cfg.physics!r} is not one of {', '.join(PHYSICS)}")
     # sampled placements: a pool of twice the demos wanted (failed slots are replaced by new ones)
     n_init = task_meta(suite, task)["n_init_states"] if cfg.placements == "init-states" else 2 * cfg.n_demos
     mine = {(i, p): s for (t, i, p), s in done.items() if t == task}
@@ -260,6 +271,12 @@ def _round_jobs(cfg: CollectConfig, suite: str, tasks: list[int]) -> list[dict[s
     """The next round's jobs (chunks of attempts of one task), planned from the finished attempts;
     empty when every task has ``n_demos`` or used its passes."""
     done = _done_shards(cfg.out, suite)
+    other = sorted({v.get("physics", "exact") for v in done.values()} - {cfg.physics})
+    if other:
+        raise ValueError(
+            f"{shard_dir(cfg.out, suite)} holds demos made with physics={other[0]}, not {cfg.physics!r}: "
+            "collect into another --out"
+        )
     standard = cfg.placements == "init-states"
     if any((v.get("placement_seed") is None) != standard for v in done.values()):
         raise ValueError(
@@ -280,6 +297,7 @@ def _round_jobs(cfg: CollectConfig, suite: str, tasks: list[int]) -> list[dict[s
                     "out": str(cfg.out),
                     "attempts": todo[k : k + size],
                     "placements": cfg.placements,
+                    "physics": cfg.physics,
                 }
             )
     return jobs
@@ -345,6 +363,8 @@ def build_suite_file(cfg: CollectConfig, suite: str, tasks: list[int]) -> Path:
         data.attrs["libero_name"] = get_suite(suite).libero_name
         data.attrs["env_args"] = json.dumps({"suite": suite, "obs_mode": "state", "action_chunk": None})
         data.attrs["placements"] = cfg.placements
+        if cfg.physics != "exact":  # absent: exact (files made before the option are unchanged)
+            data.attrs["physics"] = cfg.physics
         data.attrs["total"] = total
         data.attrs["n_demos"] = len(keep)
         data.attrs["per_task"] = json.dumps(stats)

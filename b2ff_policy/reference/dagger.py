@@ -52,6 +52,8 @@ class TakeoverConfig:
     workers: int = 2  # processes, one env each
     seed: int = 0  # seeds the takeover points and the noise
     out: Path = Path("runs/demos_takeover")  # <out>/<suite>.hdf5 and <out>/shards/
+    # the simulator's physics: exact (bitwise LIBERO's) | split (~2x faster, not the same bits: README "Physics")
+    physics: str = "exact"
 
 
 def takeover_key(task_id: int, rollout: int, k: int) -> str:
@@ -161,7 +163,7 @@ def _job(job: dict[str, Any]) -> list[dict[str, Any]]:
     cfg = TakeoverConfig(**{**job["cfg"], "out": Path(job["cfg"]["out"])})
     policy = ReferencePolicy.load(job["checkpoint"])
     suite, task = job["suite"], job["task_id"]
-    env = B2FFLiberoEnv(suite, obs_mode="state", task_id=task)
+    env = B2FFLiberoEnv(suite, obs_mode="state", task_id=task, physics=cfg.physics)
     env.horizon = env.suite.max_episode_steps + cfg.expert_extra_steps  # room for late takeovers
     d = shard_dir(cfg.out, suite)
     d.mkdir(parents=True, exist_ok=True)
@@ -175,6 +177,7 @@ def _job(job: dict[str, Any]) -> list[dict[str, Any]]:
         summary["seconds"] = round(time.perf_counter() - t0, 3)
         summary["checkpoint"] = job["checkpoint"]
         summary["checkpoint_sha"] = job["checkpoint_sha"]
+        summary["physics"] = cfg.physics
         tmp = d / f"{name}.json.tmp"
         tmp.write_text(json.dumps(summary))
         os.replace(tmp, d / f"{name}.json")  # written last: its presence means the rollout is complete
@@ -202,6 +205,12 @@ def collect_takeovers(cfg: TakeoverConfig) -> Path:
     if other:
         raise ValueError(
             f"{shard_dir(cfg.out, suite)} holds rollouts of another checkpoint ({sorted(other)}): use another --out"
+        )
+    mixed = sorted({s.get("physics", "exact") for s in done.values()} - {cfg.physics})
+    if mixed:
+        raise ValueError(
+            f"{shard_dir(cfg.out, suite)} holds rollouts made with physics={mixed[0]}, not {cfg.physics!r}: "
+            "use another --out"
         )
     meta = json.loads((Path(ckpt) / "config.json").read_text())
     if meta.get("suite") not in (None, suite):

@@ -169,3 +169,20 @@ def test_sampled_placement_on_a_fixture_and_no_leak_into_standard_episodes(cache
         assert np.linalg.norm(o["object_state"][:2] - std["object_state"][:2]) < 0.06  # bowl_1: on the stove
     again, _ = env.reset(seed=0, options={"init_state_id": 0})
     assert tree_equal(std, again)
+
+
+def test_demo_physics_is_checked_and_recorded_per_attempt(tmp_path):
+    from b2ff_gym.demos import CollectConfig, _plan_attempts, _round_jobs
+
+    with pytest.raises(ValueError, match="physics 'rk4' is not one of exact, split"):
+        _plan_attempts(CollectConfig(physics="rk4"), "Goal", 0, {})
+    cfg = CollectConfig(suites=("Goal",), tasks=(0,), n_demos=2, out=tmp_path, physics="split")
+    jobs = _round_jobs(cfg, "Goal", [0])
+    assert jobs and all(j["physics"] == "split" for j in jobs)
+    shards = tmp_path / "shards" / "Goal"
+    shards.mkdir(parents=True)
+    (shards / "demo_00_000_p0.json").write_text(
+        '{"task_id": 0, "init_state_id": 0, "attempt": 0, "success": true, "placement_seed": null}'
+    )  # an attempt from before the option: exact's
+    with pytest.raises(ValueError, match="physics=exact, not 'split'"):
+        _round_jobs(cfg, "Goal", [0])
