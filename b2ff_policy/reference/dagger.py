@@ -316,6 +316,7 @@ class DaggerConfig:
     goal_noise: float = 0.0  # goal perturbation, in feature spreads
     action_features: str = "both"  # what the action head reads of (x, v - x)
     out: Path = Path("runs/dagger")  # <out>/<suite>/round_<k>/{policy,takeovers}/
+    physics: str = "exact"  # the takeover rollouts' physics (collect-takeovers --physics)
 
     def round_tasks(self, k: int) -> tuple[int, ...]:
         spec = _per_round(self.tasks, k).strip()
@@ -403,6 +404,7 @@ def run_dagger(cfg: DaggerConfig) -> Path:
                 workers=cfg.workers,
                 seed=cfg.seed,
                 out=tk_dir,
+                physics=cfg.physics,
             )
         )
         made, failed = _takeover_counts(tk_dir / f"{suite}.hdf5")
