@@ -207,6 +207,8 @@ def _row(instance: dict[str, Any], rule: str, seed: int, run: _Run, draw: int = 
         }
     if "physics" in run.info:  # a B2FF env says which physics ran the episode's end
         extra = {**extra, "physics": run.info["physics"]}
+    if fail.get("injected") and "applied" in fail:  # what the injection did (measured from sim poses)
+        extra = {**extra, "applied": fail["applied"], "rejected_attempts": len(fail.get("attempts") or [])}
     ftype, fbin = failure_of(instance)
     return {
         "instance": instance["id"],

@@ -21,8 +21,9 @@ whole label vector is compared: ``no-fix`` and each candidate offset of C_f (the
 * **Nominal success**: with ``--nominal-split``, standard LIBERO (no failure) under split from reset against
   the committed exact standard board, ``no-fix`` on the same init states, within +-3 per suite.
 
-Applied magnitudes are the same in both arms by construction here (the injection ran exact); a split run
-from reset (``--physics-from start``) is what checks them.
+* **Injections** (``--injections EXACT SPLIT``): the applied magnitudes per type and bin, the rejected
+  directions and no-fix's success, each mode from reset (its own prefix), paired per instance. In the label
+  arms above they are the same by construction (the injection ran exact).
 """
 
 from __future__ import annotations
@@ -163,12 +164,67 @@ def nominal(exact_rows: list[dict], split_rows: list[dict]) -> list[str]:
     return lines
 
 
+def _applied_value(r: dict) -> float:
+    a = r["applied"]
+    return float(a["tilt_deg"] if r["type"] == "object_laydown" else a["magnitude_m"] * 100)  # degrees / cm
+
+
+def _mean_applied(rows: list[dict]) -> float:
+    return float(np.mean([_applied_value(r) for r in rows])) if rows else float("nan")
+
+
+def injections(exact_rows: list[dict], split_rows: list[dict]) -> list[str]:
+    """Failure instances run from reset in both modes (``no-fix``): whether the failure was injected, the
+    applied magnitude per type and bin (cm; degrees for laydown), the rejected directions, and no-fix's
+    success; split minus exact paired per instance (their prefixes differ: each mode's own trajectory)."""
+    ex = {r["instance"]: r for r in exact_rows if r["rule"] == "no-fix" and r.get("draw", 0) == 0}
+    sp = {r["instance"]: r for r in split_rows if r["rule"] == "no-fix" and r.get("draw", 0) == 0}
+    common = sorted(set(ex) & set(sp))
+    lines = [
+        "| type | bin | instances | injected exact / split | applied exact | applied split | split - exact [90 %] "
+        "| rejected directions exact / split |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    keys = sorted({(ex[i]["type"], ex[i]["bin"]) for i in common})
+    for t, b in keys:
+        ids = [i for i in common if (ex[i]["type"], ex[i]["bin"]) == (t, b)]
+        both = [i for i in ids if ex[i].get("applied") and sp[i].get("applied")]
+        d = [_applied_value(sp[i]) - _applied_value(ex[i]) for i in both]
+        lo, hi = bootstrap_ci(d, level=0.90) if d else (float("nan"), float("nan"))
+        unit = "°" if t == "object_laydown" else " cm"
+        lines.append(
+            f"| {t} | {b} | {len(ids)} | {sum(bool(ex[i]['injected']) for i in ids)} / "
+            f"{sum(bool(sp[i]['injected']) for i in ids)} | {_mean_applied([ex[i] for i in both]):.2f}{unit} | "
+            f"{_mean_applied([sp[i] for i in both]):.2f}{unit} | "
+            + (f"{np.mean(d):+.2f} [{lo:+.2f}, {hi:+.2f}] |" if d else "- |")
+            + f" {np.mean([ex[i].get('rejected_attempts', 0) for i in both]) if both else 0:.2f} / "
+            f"{np.mean([sp[i].get('rejected_attempts', 0) for i in both]) if both else 0:.2f} |"
+        )
+    rated = [i for i in common if ex[i]["injected"] and sp[i]["injected"]]
+    d = [float(sp[i]["success"]) - float(ex[i]["success"]) for i in rated]
+    if d:
+        m, lo, hi, ok = _tost(d, POOLED_MARGIN)
+        se, ss = (100 * np.mean([x[i]["success"] for i in rated]) for x in (ex, sp))
+        verdict = "within" if ok else "not within"
+        lines += [
+            "",
+            f"No-fix success from reset on the {len(rated)} instances injected in both: exact {se:.1f}, split "
+            f"{ss:.1f}, split - exact {100 * m:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] (90 %; {verdict} ±3; each "
+            "mode's own trajectory from reset, so a draw-like comparison).",
+        ]
+    return lines
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--exact", type=Path, default=Path("benchmarks/data/labels/train_draws"))
     p.add_argument("--split", type=Path, default=Path("runs/labels/split_val"))
     p.add_argument("--nominal-exact", type=Path, default=Path("benchmarks/data/boards/table1_standard_strict"))
     p.add_argument("--nominal-split", type=Path, default=None, help="a `--split standard --physics split` board")
+    p.add_argument(
+        "--injections", type=Path, nargs=2, default=None, metavar=("EXACT", "SPLIT"),
+        help="two `b2ff leaderboard --rules no-fix --split train` boards from reset, --physics exact and split",
+    )  # fmt: skip
     p.add_argument("--publish", action="store_true")
     args = p.parse_args()
     exact_rows, split_rows = _rows(args.exact), _rows(args.split)
@@ -203,6 +259,14 @@ def main() -> None:
             f"split `{args.nominal_split}`; ✓: the 90 % paired bootstrap interval within ±{100 * POOLED_MARGIN:.0f}:",
             "",
             *nominal(_rows(args.nominal_exact), _rows(args.nominal_split)),
+        ]
+    if args.injections is not None:
+        lines += [
+            "",
+            f"Injections from reset (`no-fix`, each mode's own prefix): exact `{args.injections[0]}`, split "
+            f"`{args.injections[1]}`; applied magnitude per type and bin, split minus exact paired per instance:",
+            "",
+            *injections(_rows(args.injections[0]), _rows(args.injections[1])),
         ]
     show("split_validation", "\n".join(lines), args.publish)
 
