@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from b2ff_gym import npz_tree
+from b2ff_gym.snapshot import SimSnapshot
 from b2ff_policy.bank import FamiliarFutureBank
 from b2ff_policy.policies import fingerprint
 from b2ff_policy.protocol import Milestone, capabilities
@@ -192,7 +193,10 @@ class EntryCache:
         stem = self.root / f"{key['instance']['id']}-{sha}"
         return stem.with_suffix(".npz"), stem.with_suffix(".json")
 
-    def get(self, instance: dict[str, Any], draw: Any) -> Entry | None:
+    def get(self, instance: dict[str, Any], draw: Any, physics: str) -> Entry | None:
+        """The entry of ``instance``'s prefix in ``draw``, its snapshot tagged with the ``physics`` the
+        branches will run: an entry is a prefix under the key's physics, whatever physics the run that
+        stored it switched to at the entry (``--physics-from trigger``)."""
         key = self.key(instance, draw)
         npz, manifest = self._paths(key)
         if not manifest.exists():
@@ -201,7 +205,10 @@ class EntryCache:
             return None  # a hash collision or another schema: recompute
         t = npz_tree.load(npz)
         ep = Episode(**t["ep"])
-        return Entry(t["snap"], ep, t["wrapper"], int(t["new_sim_steps"]), float(t["seconds"]), bool(t["shared"]))
+        snap = t["snap"]
+        if isinstance(snap, SimSnapshot) and snap.extra.get("physics", "exact") != physics:
+            snap = dataclasses.replace(snap, extra={**snap.extra, "physics": physics})
+        return Entry(snap, ep, t["wrapper"], int(t["new_sim_steps"]), float(t["seconds"]), bool(t["shared"]))
 
     def put(self, instance: dict[str, Any], draw: Any, entry: Entry) -> Path:
         key = self.key(instance, draw)

@@ -385,7 +385,7 @@ def _branched(
         if shared is not None:
             pre, fresh = shared, False
         else:
-            hit = entries.get(instance, d) if entries is not None else None
+            hit = entries.get(instance, d, config.physics) if entries is not None else None
             if hit is not None:
                 pre, fresh = _cached_prefix(env, policy, instance, config, bound, d, hit), False
                 if hit.shared:
