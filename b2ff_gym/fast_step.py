@@ -435,16 +435,14 @@ def _osc_holder(robot: Any, kin: _Kinematics, torque_limits: tuple[np.ndarray, n
     computed. ``holder(action)`` binds one control step's goal and gripper action and returns the
     per-substep call. The controller's cached kinematics (``ee_pos``, ``J_full``...) stay as the policy
     step left them: nothing reads them before the next policy step recomputes them."""
-    c, gripper, sim = robot.controller, robot.gripper, robot.sim
+    c, gripper = robot.controller, robot.gripper
     data, sid = kin.data, kin.sid
     qpos_index = np.asarray(c.qpos_index, np.int64)
     qvel_index = np.asarray(c.qvel_index, np.int64)
     low, high = (np.ascontiguousarray(x, np.float64) for x in torque_limits)
     arm_idx = np.asarray(robot._ref_joint_actuator_indexes, np.int64)
-    grip_idx = np.asarray([sim.model.actuator_name2id(a) for a in gripper.actuators], np.int64)
-    ctrl_range = sim.model.actuator_ctrlrange[grip_idx]
-    bias = 0.5 * (ctrl_range[:, 1] + ctrl_range[:, 0])
-    weight = 0.5 * (ctrl_range[:, 1] - ctrl_range[:, 0])
+    grip, bias, weight = _gripper_map(robot)
+    grip_idx = np.asarray(grip, np.int64)
     cdim, adim = c.control_dim, robot.action_dim
 
     def holder(action: Any) -> Any:
@@ -491,6 +489,15 @@ def _osc_torques(c: Any) -> np.ndarray:
     return c.torques
 
 
+def _gripper_map(robot: Any) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """The gripper's actuator ids and their ctrlrange bias / weight (robosuite ``grip_action``'s own
+    expressions): constants of the model."""
+    sim = robot.sim
+    idx = [sim.model.actuator_name2id(a) for a in robot.gripper.actuators]
+    ctrl_range = sim.model.actuator_ctrlrange[idx]
+    return idx, 0.5 * (ctrl_range[:, 1] + ctrl_range[:, 0]), 0.5 * (ctrl_range[:, 1] - ctrl_range[:, 0])
+
+
 def _robot_control(robot: Any, original: Any, torque_limits: tuple[np.ndarray, np.ndarray]):
     """``SingleArm.control`` for the substeps between policy steps (no new goal, no history buffers);
     policy steps run robosuite's own method. Gripper actuator ids and their ctrlrange bias/weight are
@@ -500,10 +507,7 @@ def _robot_control(robot: Any, original: Any, torque_limits: tuple[np.ndarray, n
     cdim, adim = c.control_dim, robot.action_dim
     low, high = torque_limits
     arm_idx = robot._ref_joint_actuator_indexes
-    grip_idx = [sim.model.actuator_name2id(a) for a in gripper.actuators]
-    ctrl_range = sim.model.actuator_ctrlrange[grip_idx]
-    bias = 0.5 * (ctrl_range[:, 1] + ctrl_range[:, 0])
-    weight = 0.5 * (ctrl_range[:, 1] - ctrl_range[:, 0])
+    grip_idx, bias, weight = _gripper_map(robot)
 
     def control(action: Any, policy_step: bool = False) -> None:
         if policy_step or robot.controller is not c:
