@@ -75,12 +75,16 @@ def make_raw_env(
     """LIBERO's ControlEnv with no camera observables (we render ourselves, only when asked).
 
     ``render=False`` creates no renderer at all. ``hard_reset=False`` keeps the model between resets
-    (2-3 s -> 0.03 s). ``fast_step`` installs :mod:`b2ff_gym.fast_step` (bitwise LIBERO's step, faster);
-    ``False`` keeps LIBERO's own step; ``None``: :func:`fast_step_default`. ``physics``: the fast step's
-    mode (``exact`` / ``split``, :mod:`b2ff_gym.fast_step`).
+    (2-3 s -> 0.03 s); a new build loads the compiled model from :mod:`b2ff_gym.model_cache` (2.2 s ->
+    0.3 s after the first build of the task on this machine). ``fast_step`` installs
+    :mod:`b2ff_gym.fast_step` (bitwise LIBERO's step, faster); ``False`` keeps LIBERO's own step;
+    ``None``: :func:`fast_step_default`. ``physics``: the fast step's mode (``exact`` / ``split``).
     """
     from libero.libero.envs.env_wrapper import ControlEnv
 
+    from b2ff_gym import model_cache
+
+    model_cache.install()  # the task's compiled model from the disk cache (b2ff_gym.model_cache)
     env = ControlEnv(
         bddl_file_name=bddl_file,
         use_camera_obs=False,

@@ -1,10 +1,18 @@
-"""End to end, side by side on this machine: the quick board and a label sample under physics exact and split.
+"""End to end, side by side on this machine: the quick board and a label sample, today's step against split.
 
     python benchmarks/board_speed.py [--workers 2] [--draws 2] [--label-n 2] [--out runs/bench/board_speed] [--publish]
     python benchmarks/board_speed.py --no-run --out runs/bench/board_speed --publish   # re-read the last runs
 
-Per mode, one after the other, each from a cold recovery-entry cache (its own directory) and the same
+Three arms, one after the other, each from a cold recovery-entry cache (its own directory), on the same
 instances and rules:
+
+* ``exact-compile``: physics ``exact`` with every task model compiled from XML (``B2FF_MODEL_CACHE=off``):
+  the project before the model cache, the baseline the targets are set against;
+* ``exact``: physics ``exact`` with the compiled-model cache (:mod:`b2ff_gym.model_cache`) warm;
+* ``split``: physics ``split``, the model cache warm.
+
+The warm cache is ``<out>/models``, filled before the timed runs by building every task of the four suites
+once (the one-time cost on a machine, reported apart). Per arm:
 
 * **board**: ``b2ff leaderboard --n 3`` (the quick board: 12 ``test`` instances over the four suites, every
   rule and the oracle) with ``--draws`` noise draws, no videos;
@@ -13,14 +21,16 @@ instances and rules:
 Reported: wall seconds, episode-seconds (the rows' own time: what the workers spent) and, for labels,
 instance-draws per hour; then a projection, from the board's per-instance costs by suite, of the full
 ``test`` board over K = 3 draws (every rule on every recoverable instance; the oracle on a stratified
-third), in both modes. Writes ``<out>/<mode>/{board,labels}`` and ``<out>/speed.json``; ``--publish``
-appends the tables to ``benchmarks/results/board_speed.md``.
+third). The two exact arms' rows must be equal but for their timings (the cache loads the same model).
+Writes ``<out>/<arm>/{board,labels}`` and ``<out>/speed.json``; ``--publish`` appends the tables to
+``benchmarks/results/board_speed.md``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -30,14 +40,43 @@ from pathlib import Path
 
 from _publish import show
 
-MODES = ("exact", "split")
+from b2ff_policy.runs import row_differences, row_key
+
+# arm -> (physics, compiled-model cache)
+ARMS = {"exact-compile": ("exact", False), "exact": ("exact", True), "split": ("split", True)}
 PROJECT_K = 3
+SUITES = ("Object", "Spatial", "Goal", "Long")
 
 
-def _b2ff(args: list[str]) -> float:
+def _b2ff(args: list[str], env: dict[str, str]) -> float:
     t = time.perf_counter()
-    subprocess.run([str(Path(sys.executable).with_name("b2ff")), *args], check=True, stdout=subprocess.DEVNULL)
+    subprocess.run([str(Path(sys.executable).with_name("b2ff")), *args], check=True, stdout=subprocess.DEVNULL, env=env)
     return time.perf_counter() - t
+
+
+def _cache_env(out: Path, warm: bool) -> dict[str, str]:
+    env = dict(os.environ)
+    env["B2FF_MODEL_CACHE"] = str(out / "models") if warm else "off"
+    env["B2FF_MODEL_CACHE_GB"] = "64"  # every task stays: the arms must not evict each other's models
+    return env
+
+
+def warm_models(out: Path) -> dict[str, float]:
+    """Build every task of the four suites once into ``<out>/models``: seconds and bytes of the one-time fill."""
+    code = (
+        "import time; from b2ff_gym import _libero; from b2ff_gym.suites import get_suite, num_tasks\n"
+        "t = time.perf_counter()\n"
+        f"for s in {SUITES!r}:\n"
+        "    name = get_suite(s).libero_name\n"
+        "    for k in range(num_tasks(s)):\n"
+        "        _libero.make_raw_env(_libero.task_info(name, k)['bddl_file'], render=False).close()\n"
+        "print(time.perf_counter() - t)"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code], check=True, capture_output=True, text=True, env=_cache_env(out, True)
+    )
+    files = list((out / "models").glob("*.mjb"))
+    return {"fill_s": float(r.stdout.split()[-1]), "models": len(files), "bytes": sum(f.stat().st_size for f in files)}
 
 
 def _rows(run: Path) -> list[dict]:
@@ -45,16 +84,17 @@ def _rows(run: Path) -> list[dict]:
 
 
 def run(args: argparse.Namespace) -> dict:
-    walls: dict[str, dict[str, float]] = {}
-    for mode in MODES:
-        d = args.out / mode
+    walls: dict[str, dict[str, float]] = {"models": warm_models(args.out)}
+    for arm, (mode, cached) in ARMS.items():
+        d = args.out / arm
         shutil.rmtree(d, ignore_errors=True)  # a fresh run (a leaderboard would resume)
+        env = _cache_env(args.out, cached)
         common = ["--physics", mode, "--workers", str(args.workers)]
         board = ["leaderboard", "--n", "3", "--qualitative", "0", "--draws", str(args.draws), *common]
         board += ["--out", str(d / "board"), "--entry-cache", str(d / "board_entries")]
         labels = ["collect-labels", "--n", str(args.label_n), "--draws", "4", *common]
         labels += ["--out", str(d / "labels"), "--entry-cache", str(d / "label_entries")]
-        walls[mode] = {"board": _b2ff(board), "labels": _b2ff(labels)}
+        walls[arm] = {"board": _b2ff(board, env), "labels": _b2ff(labels, env)}
     (args.out / "walls.json").write_text(json.dumps(walls, indent=1))
     return walls
 
@@ -88,56 +128,84 @@ def _projection(rows: list[dict]) -> tuple[float, dict[str, float]]:
 
 def report(args: argparse.Namespace, walls: dict) -> str:
     res: dict[str, dict] = {}
-    for mode in MODES:
-        b, lab = _rows(args.out / mode / "board"), _rows(args.out / mode / "labels")
+    for arm in ARMS:
+        b, lab = _rows(args.out / arm / "board"), _rows(args.out / arm / "labels")
         pairs = len({(r["instance"], r["draw"]) for r in lab})
-        proj, by = _projection(b)
-        res[mode] = {
-            "board_wall": walls.get(mode, {}).get("board"),
+        proj, _ = _projection(b)
+        res[arm] = {
+            "board_wall": walls.get(arm, {}).get("board"),
             "board_episode_s": sum(r["seconds"] for r in b),
             "board_rows": len(b),
-            "labels_wall": walls.get(mode, {}).get("labels"),
+            "labels_wall": walls.get(arm, {}).get("labels"),
             "labels_episode_s": sum(r["seconds"] for r in lab),
             "label_pairs": pairs,
             "projection_s": proj,
-            "projection_by_suite": by,
-            "success": {(r["instance"], r["rule"], r["draw"]): r["success"] for r in b},
+            "rows": {row_key(r): r for r in b + lab},
         }
-    e, s = res["exact"], res["split"]
-    same = sum(e["success"][k] == s["success"].get(k) for k in e["success"])
+    base, e, s = res["exact-compile"], res["exact"], res["split"]
+    equal_cache = row_differences(base["rows"], e["rows"])
+    same = sum(e["rows"][k]["success"] == s["rows"].get(k, {}).get("success") for k in e["rows"])
 
     def h(x: float | None) -> str:
         return "-" if x is None else f"{x:.0f}"
 
+    def ratio(a: float | None, b: float | None) -> str:
+        return f"{a / b:.2f}" if a and b else "-"
+
+    def line(name: str, key: str, fmt=h, scale: float = 1.0) -> str:
+        v = [res[a][key] for a in ARMS]
+        v = [None if x is None else x * scale for x in v]
+        return (
+            f"| {name} | {' | '.join(fmt(x) for x in v)} | {ratio(v[2], v[0])} | {ratio(v[2], v[1])} | "
+            f"{ratio(v[1], v[0])} |"
+        )
+
+    def per_hour(r: dict) -> float:
+        return 3600 * r["label_pairs"] / r["labels_episode_s"]
+
+    m = walls.get("models", {})
     lines = [
         f"The quick board (`b2ff leaderboard --n 3 --draws {args.draws}`: 12 test instances, every rule and the "
-        f"oracle) and a label sample (`b2ff collect-labels --n {args.label_n} --draws 4`), each mode from a cold "
-        f"recovery-entry cache, {args.workers} workers, one after the other on this machine.",
+        f"oracle) and a label sample (`b2ff collect-labels --n {args.label_n} --draws 4`), each arm from a cold "
+        f"recovery-entry cache, {args.workers} workers, one after the other on this machine. `exact-compile`: "
+        "today's exact step compiling every model (`B2FF_MODEL_CACHE=off`); `exact` and `split`: the "
+        "compiled-model cache warm"
+        + (
+            f" (filled once before: {m['models']} task models, {m['bytes'] / 2**30:.1f} GiB, {m['fill_s']:.0f} s)."
+            if m
+            else "."
+        ),
         "",
-        "| | exact | split | split / exact |",
-        "|---|---|---|---|",
-        f"| board wall s | {h(e['board_wall'])} | {h(s['board_wall'])} | "
-        + (f"{s['board_wall'] / e['board_wall']:.2f} |" if e["board_wall"] and s["board_wall"] else "- |"),
-        f"| board episode-seconds | {e['board_episode_s']:.0f} | {s['board_episode_s']:.0f} | "
-        f"{s['board_episode_s'] / e['board_episode_s']:.2f} |",
-        f"| labels wall s ({e['label_pairs']} instance-draws) | {h(e['labels_wall'])} | {h(s['labels_wall'])} | "
-        + (f"{s['labels_wall'] / e['labels_wall']:.2f} |" if e["labels_wall"] and s["labels_wall"] else "- |"),
-        f"| label instance-draws per hour (episode time, 1 worker) | "
-        f"{3600 * e['label_pairs'] / e['labels_episode_s']:.0f} | "
-        f"{3600 * s['label_pairs'] / s['labels_episode_s']:.0f} | "
-        f"{e['labels_episode_s'] / s['labels_episode_s']:.2f}x |",
-        f"| projected full test board, K = {PROJECT_K}, oracle on a third: episode-hours | "
-        f"{e['projection_s'] / 3600:.1f} | {s['projection_s'] / 3600:.1f} | "
-        f"{s['projection_s'] / e['projection_s']:.2f} |",
-        f"| the same on {args.workers} workers: wall hours | {e['projection_s'] / 3600 / args.workers:.1f} | "
-        f"{s['projection_s'] / 3600 / args.workers:.1f} | |",
+        "| | exact-compile | exact | split | split / exact-compile | split / exact | exact / exact-compile |",
+        "|---|---|---|---|---|---|---|",
+        line("board wall s", "board_wall"),
+        line("board episode-seconds", "board_episode_s"),
+        line(f"labels wall s ({e['label_pairs']} instance-draws)", "labels_wall"),
+        "| label instance-draws per hour (episode time, 1 worker) | "
+        + " | ".join(f"{per_hour(res[a]):.0f}" for a in ARMS)
+        + f" | {per_hour(s) / per_hour(base):.2f}x | {per_hour(s) / per_hour(e):.2f}x | "
+        f"{per_hour(e) / per_hour(base):.2f}x |",
+        line(
+            f"projected full test board, K = {PROJECT_K}, oracle on a third: episode-hours",
+            "projection_s",
+            lambda x: f"{x:.1f}",
+            1 / 3600,
+        ),  # fmt: skip
+        line(
+            f"the same on {args.workers} workers: wall hours",
+            "projection_s",
+            lambda x: f"{x:.1f}",
+            1 / 3600 / args.workers,
+        ),  # fmt: skip
         "",
-        f"Board outcomes equal between the modes on {same} of {len(e['success'])} (instance, rule, draw) rows "
-        "(split is not bitwise exact: a differing outcome is the chaos of contact, judged over draws by "
-        "`benchmarks/split_validation.py`).",
+        "Rows with and without the model cache (exact-compile against exact, board and labels, timings aside): "
+        + ("all equal." if not equal_cache else f"{len(equal_cache)} differ: " + "; ".join(equal_cache[:5])),
+        f"Board and label outcomes equal between exact and split on {same} of {len(e['rows'])} (instance, rule, "
+        "draw) rows (split is not bitwise exact: a differing outcome is the chaos of contact, judged over draws "
+        "by `benchmarks/split_validation.py`).",
     ]
     (args.out / "speed.json").write_text(
-        json.dumps({m: {k: v for k, v in r.items() if k != "success"} for m, r in res.items()}, indent=1)
+        json.dumps({a: {k: v for k, v in r.items() if k != "rows"} for a, r in res.items()} | {"models": m}, indent=1)
     )
     return "\n".join(lines)
 
