@@ -231,38 +231,53 @@ def one_se_choice(cv: dict[str, Any], mode: str) -> str:
     return min(ok, key=lambda n: (cv[n]["params"], -cv[n][mode]["mean"]))
 
 
+def decide(
+    groups: Sequence[Group],
+    extra: Sequence[Group],
+    names: Sequence[str],
+    folds: int,
+    holdout: float,
+    seed: int,
+    progress: Callable[[str], None] = print,
+) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """Steps 1-4 of the module docstring on ``groups`` (+ ``extra``, training only): (CV results, the
+    decision per rule, the shipped scorer per rule refitted on every group). ``select-selector`` runs it on
+    the train labels; the nested CV of the deployable gain (``selector.nested``) on each outer training part."""
+    sel, held = split_by_init_state(groups, holdout, seed)
+    held_keys = {g.key for g in held}
+    extra_sel = [g for g in extra if g.key not in held_keys]
+    progress(f"{len(groups)} groups ({len(sel)} for selection, {len(held)} held out), {len(extra)} extra")
+    cv = cross_validate(sel, extra_sel, names, folds, seed, progress)
+    table = learners()
+    decision: dict[str, Any] = {}
+    shipped: dict[str, Any] = {}
+    for mode in MODES:
+        pick = one_se_choice(cv, mode)
+        fitted = table[pick].fit([*sel, *extra_sel], seed)
+        const = table["constant"].fit([*sel, *extra_sel], seed)
+        e_pick, e_const = evaluate(fitted, held), evaluate(const, held)
+        ship = pick if e_pick[mode] >= e_const[mode] else "constant"
+        decision[mode] = {
+            "cv_choice": pick,
+            "held_out": {"choice": e_pick, "constant": e_const},
+            "shipped": ship,
+            "fell_back": ship != pick,
+        }
+        shipped[mode] = table[ship].fit([*groups, *extra], seed)
+        progress(f"{mode}: CV chose {pick}; held out {e_pick[mode]:.3f} vs constant {e_const[mode]:.3f} -> ship {ship}")
+    return cv, decision, shipped
+
+
 def select_selector(cfg: SelectConfig) -> dict[str, Any]:
     """CV, the held-out decision, the shipped selectors; returns the summary written to cv.json."""
     t0 = time.perf_counter()
     groups, extra = load_all(cfg.labels), load_all(cfg.extra)
     if not groups:
         raise ValueError(f"no recovery groups in {', '.join(map(str, cfg.labels))}")
-    sel, held = split_by_init_state(groups, cfg.holdout, cfg.seed)
-    held_keys = {g.key for g in held}
-    extra_sel = [g for g in extra if g.key not in held_keys]
     names = list(cfg.learners) or list(learners())
-    print(f"{len(groups)} groups ({len(sel)} for selection, {len(held)} held out), {len(extra)} extra")
     with single_torch_thread():  # the float results depend on the thread count
-        cv = cross_validate(sel, extra_sel, names, cfg.folds, cfg.seed)
-        table = learners()
-        decision: dict[str, Any] = {}
-        shipped: dict[str, Any] = {}
-        for mode in MODES:
-            pick = one_se_choice(cv, mode)
-            fitted = table[pick].fit([*sel, *extra_sel], cfg.seed)
-            const = table["constant"].fit([*sel, *extra_sel], cfg.seed)
-            e_pick, e_const = evaluate(fitted, held), evaluate(const, held)
-            ship = pick if e_pick[mode] >= e_const[mode] else "constant"
-            decision[mode] = {
-                "cv_choice": pick,
-                "held_out": {"choice": e_pick, "constant": e_const},
-                "shipped": ship,
-                "fell_back": ship != pick,
-            }
-            shipped[mode] = table[ship].fit([*groups, *extra], cfg.seed)
-            print(
-                f"{mode}: CV chose {pick}; held out {e_pick[mode]:.3f} vs constant {e_const[mode]:.3f} -> ship {ship}"
-            )
+        cv, decision, shipped = decide(groups, extra, names, cfg.folds, cfg.holdout, cfg.seed)
+    sel, held = split_by_init_state(groups, cfg.holdout, cfg.seed)  # decide()'s parts, for the lineage
     suites = sorted({g.suite for g in groups})
     shas = {s: sorted({g.policy_sha for g in groups if g.suite == s}) for s in suites}
     dims = [[s, int(next(g.obs.shape[0] for g in groups if g.suite == s))] for s in suites]
