@@ -36,6 +36,8 @@ from b2ff_policy.protocol import (
 from b2ff_policy.rules import RecoveryContext, Selection, SelectionRule
 from b2ff_policy.triggers import Forks, ObservesExecution, Trigger
 
+RELEASES = ("window", "reached")  # RecoveryConfig.release
+
 
 @dataclasses.dataclass(frozen=True)
 class RecoveryConfig:
@@ -45,10 +47,19 @@ class RecoveryConfig:
     window: int = 5  # W: action-only chunks with v* held fixed
     history: int = 4  # |H_f|: observations kept at decision points
     retrigger: bool = False  # may a later trigger start another window? (off = the paper's protocol)
+    # when the hold ends: "window" (the paper's: all W chunks) | "reached" (issue 39: at most W, released
+    # at the first decision point where encode(o_t) is within reach_scale x the policy's own one-chunk
+    # step at o_f, |encode(v_f) - encode(o_f)| with v_f its foresight: a reached target stops overriding)
+    release: str = "window"
+    reach_scale: float = 1.0
 
     def validate(self) -> None:
         if self.window < 1 or self.history < 1:
             raise ValueError(f"window and history must be >= 1, got {self.window}, {self.history}")
+        if self.release not in RELEASES:
+            raise ValueError(f"release {self.release!r} is not one of {', '.join(RELEASES)}")
+        if not self.reach_scale > 0:
+            raise ValueError(f"reach_scale must be > 0, got {self.reach_scale}")
         if self.bank.size < 1 or not self.bank.offsets:
             raise ValueError(f"the bank needs M >= 1 and at least one offset, got {self.bank}")
 
@@ -107,6 +118,7 @@ class RecoveryWrapper:
         self.ctx: RecoveryContext | None = None
         self.history: list[Observation] = []
         self.rng = np.random.default_rng(seed)
+        self._reach: float | None = None  # release="reached": the distance that counts as reached
         # (t, chunk) of the last decision point, not yet shown to an observing trigger with its result:
         # ``executed`` shows it at once (the chunk the env ran, after any action noise); otherwise the next
         # ``step`` does, with the policy's chunk
@@ -173,6 +185,9 @@ class RecoveryWrapper:
             f = self.trigger.index(self.t, obs, info)
             if f is not None and (not self.fired or f != self.record.recoveries[-1]["f"]):
                 self._enter_recovery(f, obs)
+        if self.r > 0 and self._reached(obs):  # release="reached": the held target is reached
+            self.record.recoveries[-1]["released"] = cfg.window - self.r
+            self.r = 0
         if self.r > 0:
             assert self.selection is not None and self.ctx is not None
             k = cfg.window - self.r
@@ -185,6 +200,16 @@ class RecoveryWrapper:
             _, a = self.policy.predict(obs)
             self.record.modes.append("joint")
         return a
+
+    def _reached(self, obs: Observation) -> bool:
+        """release="reached": after at least one held chunk, encode(o_t) within the reach of v* (the
+        policy's one-chunk step at o_f times ``reach_scale``, fixed when recovery starts)."""
+        if self.config.release != "reached" or self.r == self.config.window or self._reach is None:
+            return False
+        assert self.selection is not None and self.selection.milestone is not None
+        z = np.asarray(self.policy.encode(obs), np.float64)  # type: ignore[union-attr]
+        v = np.asarray(self.policy.encode(self.selection.milestone), np.float64)  # type: ignore[union-attr]
+        return bool(np.linalg.norm(z - v) <= self._reach)
 
     def would_trigger(self, obs: Observation, info: dict[str, Any] | None = None) -> bool:
         """Whether ``step(obs, info)`` would enter recovery now (no state changes; triggers answer the
@@ -210,7 +235,7 @@ class RecoveryWrapper:
             self.foresight,
             self.tracing,
         )
-        w.t, w.r, w.fired = self.t, self.r, self.fired
+        w.t, w.r, w.fired, w._reach = self.t, self.r, self.fired, self._reach
         w.selection, w.ctx = copy.copy(self.selection), copy.copy(self.ctx)
         w.history = list(self.history)
         w.observes, w.pending = self.observes, self.pending
@@ -255,6 +280,12 @@ class RecoveryWrapper:
         if sel.milestone is None:  # no-fix: stay nominal
             return
         self.selection, self.ctx, self.r = sel, ctx, self.config.window
+        if self.config.release == "reached":  # the policy's own one-chunk step at o_f: the reach of v*
+            p: Any = self.policy
+            z = np.asarray(p.encode(obs), np.float64)
+            self._reach = self.config.reach_scale * float(np.linalg.norm(np.asarray(p.encode(p.predict(obs)[0])) - z))
+            entry["reach"] = self._reach
+            entry["released"] = None
 
 
 def needs_foresight(rule: Any) -> bool:

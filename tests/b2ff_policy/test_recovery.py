@@ -215,3 +215,34 @@ def test_episode_runner_records_and_survives_a_bad_policy():
     bad = RecoveryWrapper(ReturnsNaN(), make_rule("fixed-current"), ControlledTrigger())
     rec = run_recovery_episode(FakeInjectEnv(), bad, inst)
     assert rec["success"] is False and "invalid chunk" in rec["error"]
+
+
+@pytest.mark.parametrize("release", ["window", "reached"])
+def test_release_when_reached_ends_the_hold_at_the_first_reached_decision_point(release):
+    """release="reached" (issue 39): the hold ends at the first decision point (after one held chunk) whose
+    encoding is within the policy's own one-chunk step at o_f of v*; "window" holds all W chunks."""
+    p = FakeForesightPolicy(noise=0.0)
+    cfg = RecoveryConfig(window=5, release=release)
+    w = RecoveryWrapper(p, make_rule("fixed-current"), ControlledTrigger(), cfg)
+    env = FakeEnvInfo(inject_chunk=3)
+    w.reset("task", seed=0)
+    for t in range(1, 13):
+        obs = fake_obs(t)
+        if t == 6:  # the second held chunk's decision point: the state is the held milestone's
+            obs = {"state": np.concatenate([w.selection.milestone.payload, np.zeros(12, np.float32)])}
+        w.step(obs, env.info(t))
+    rec = w.record.recoveries[0]
+    if release == "window":
+        assert w.record.modes == ["joint"] * 3 + ["action-only"] * 5 + ["joint"] * 4
+        assert "released" not in rec
+    else:
+        assert w.record.modes == ["joint"] * 3 + ["action-only"] * 2 + ["joint"] * 7
+        assert rec["released"] == 2
+        assert rec["reach"] == pytest.approx(float(np.linalg.norm(p.step)), rel=1e-5)
+
+
+def test_release_options_are_checked():
+    with pytest.raises(ValueError, match="release 'soon' is not one of window, reached"):
+        RecoveryConfig(release="soon").validate()
+    with pytest.raises(ValueError, match="reach_scale"):
+        RecoveryConfig(release="reached", reach_scale=0.0).validate()
