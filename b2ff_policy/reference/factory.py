@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from b2ff_policy.protocol import ForesightPolicy
@@ -14,6 +15,13 @@ def make_reference(suite: str, checkpoint: str | Path | None = None, lookahead: 
     action head aims S chunks ahead along the familiar future (``lookahead.py``; the checkpoint must have
     been trained with ``--hindsight-k`` >= S)."""
     path = checkpoint if checkpoint is not None else shipped_checkpoint(suite)
+    meta_file = Path(path) / "config.json"
+    if meta_file.exists() and json.loads(meta_file.read_text()).get("model", {}).get("action_features") == "task":
+        from b2ff_policy.reference.task_centric import TaskCentricPolicy  # torch at its top
+
+        if lookahead != 1:
+            raise ValueError(f"{path} is a task-centric checkpoint (task_centric.py): lookahead is not supported")
+        return TaskCentricPolicy.load(path)
     if lookahead == 1:
         return ReferencePolicy.load(path)
     from b2ff_policy.reference.lookahead import LookaheadPolicy

@@ -46,7 +46,8 @@ class TrainConfig:
     # fine-tune: start every member from this checkpoint's weights (same suite, architecture and member
     # count; its normalisation kept) instead of from scratch; use a lower --lr
     init: Path | None = None
-    action_features: str = "both"  # both | absolute | relative: what the action head reads (features.py)
+    # both | absolute | relative (features.py) | task (task_centric.py): what the action head reads
+    action_features: str = "both"
     shift_xy: float = 0.0  # translation augmentation (m): scene moved by U(+-shift_xy) in x, y per sample
     hidden: int = 256  # MLP width
     depth: int = 3  # hidden layers per head
@@ -61,9 +62,13 @@ class TrainConfig:
         if self.preset not in PRESETS:
             raise ValueError(f"preset {self.preset!r} is not one of {', '.join(PRESETS)}")
         from b2ff_policy.reference.features import ACTION_FEATURES
+        from b2ff_policy.reference.task_centric import TASK
 
-        if self.action_features not in ACTION_FEATURES:
-            raise ValueError(f"action_features {self.action_features!r} is not one of {', '.join(ACTION_FEATURES)}")
+        if self.action_features not in (*ACTION_FEATURES, TASK):
+            allowed = ", ".join((*ACTION_FEATURES, TASK))
+            raise ValueError(f"action_features {self.action_features!r} is not one of {allowed}")
+        if self.action_features == TASK and (self.members != 1 or self.init is not None):
+            raise ValueError("action_features 'task' trains one net from scratch: drop --members / --init")
         if self.hindsight_k < 1:
             raise ValueError(f"hindsight_k must be >= 1, not {self.hindsight_k}")
         if not self.goal_noise >= 0:
@@ -135,16 +140,22 @@ def train_policy(cfg: TrainConfig) -> Path:
         shares = [1.0 - cfg.extra_share] + [cfg.extra_share * len(p.x) / n_extra for p in parts[1:]]
     data = concat_demos(parts, shares)
     torch.set_num_threads(cfg.threads)
-    mcfg = ModelConfig(
-        feature_dim=spec.dim,
-        n_tasks=len(instructions),
-        chunk_length=cfg.chunk_length,
-        hidden=cfg.hidden,
-        depth=cfg.depth,
-        n_slots=spec.n_slots,
-        action_features=cfg.action_features,
-        members=cfg.members,
-    )
+    from b2ff_policy.reference.task_centric import TASK, TaskModelConfig, suite_task_slots
+
+    sizes = {
+        "feature_dim": spec.dim,
+        "n_tasks": len(instructions),
+        "chunk_length": cfg.chunk_length,
+        "hidden": cfg.hidden,
+        "depth": cfg.depth,
+        "n_slots": spec.n_slots,
+        "action_features": cfg.action_features,
+        "members": cfg.members,
+    }
+    if cfg.action_features == TASK:  # the task-centric action head (issue 39, lever 1)
+        mcfg: Any = TaskModelConfig(**sizes, task_slots=suite_task_slots(name, len(instructions)))
+    else:
+        mcfg = ModelConfig(**sizes)
     from b2ff_policy.reference.features import world_xy_masks
 
     xy_masks = np.stack([world_xy_masks(spec, counts[t][0]) for t in range(len(instructions))])
@@ -244,10 +255,11 @@ def _fit(
     from tqdm import tqdm
 
     from b2ff_policy.reference.model import ForesightNet
+    from b2ff_policy.reference.task_centric import TASK, TaskCentricNet
 
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    net = ForesightNet(mcfg)
+    net = TaskCentricNet(mcfg) if mcfg.action_features == TASK else ForesightNet(mcfg)
     if init is not None:
         net.load_state_dict(init)
     else:

@@ -292,3 +292,49 @@ def test_lookahead_aims_the_action_head_further_along_the_familiar_future(tmp_pa
     assert mv.equals(Milestone(payload=v.payload))  # the milestone (and so the bank) is unchanged
     np.testing.assert_array_equal(chunk, base.act(obs, g))
     assert three.imagine(v).equals(base.imagine(v))
+
+
+def test_task_centric_action_head_reads_only_the_tasks_objects(tmp_path):
+    """action_features="task" (issue 39, lever 1): trains, loads through the `reference` spec, and its
+    actions ignore world-frame positions and other objects but follow the target's offset to the eef."""
+    from b2ff_policy.policies import fingerprint, make_policy
+    from b2ff_policy.reference.task_centric import TaskCentricPolicy, suite_task_slots, task_mask, task_slots
+
+    assert task_slots(["soup_1", "basket_1", "milk_1"], [["in", "soup_1", "basket_1_contain_region"]]) == (0, 1)
+    assert task_slots(["bowl_1"], [["open", "wooden_cabinet_1_top_region"]]) == (-1, -1)  # a fixture: none
+    assert set(suite_task_slots("Object", 10)) == {(0, 1)}
+    spec = FeatureSpec(n_slots=3, n_joints=1)
+    m = task_mask(spec.dim, 3, (0, 2))
+    assert not m[0:3].any() and m[3:11].all()  # no eef position; rotation and gripper
+    assert not m[11:14].any() and m[14:23].all()  # slot 0: offset and rotation, not its world position
+    assert not m[23:35].any() and m[38:47].all() and m[47] == 1  # slot 1 dropped, slot 2 kept, joints kept
+    _fake_suite_file(tmp_path / "Object.hdf5")
+    out = train_policy(
+        TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "task", action_features="task")
+    )
+    meta = json.loads((out / "config.json").read_text())
+    assert meta["model"]["action_features"] == "task" and len(meta["model"]["task_slots"]) == 10
+    p = make_policy("reference", "Object", checkpoint=str(out))
+    assert isinstance(p, TaskCentricPolicy)
+    base = make_policy("reference", "Object")
+    assert fingerprint(p)["code"] != fingerprint(base)["code"]
+    _, _, instr = suite_layout("Object")
+    p.reset(instr[0])
+    obs = _one_obs()
+    v = p.predict(obs)[0]
+    moved = {k: x.copy() for k, x in obs.items()}
+    moved["state"][:3] += 0.05  # the eef and every object move together: no offset changes
+    moved["object_state"][0:3] += 0.05  # the target (slot 0)
+    moved["object_state"][7:10] += 0.05  # its goal, the basket (slot 1)
+    moved["object_state"][14:17] += 0.3  # slot 2 (not the task's): dropped
+    shift = np.zeros_like(v.payload)
+    shift[[0, 1, 2, 11, 12, 13, 23, 24, 25]] = 0.05  # the milestone moves with the scene
+    shift[35:38] = 0.3
+    from b2ff_policy.protocol import Milestone
+
+    a0 = p.act(obs, v)
+    np.testing.assert_allclose(p.act(moved, Milestone(payload=v.payload + shift)), a0, atol=1e-5)
+    moved["object_state"][:3] += 0.1  # the target moves relative to the eef: the actions change
+    assert not np.allclose(p.act(moved, Milestone(payload=v.payload + shift)), a0, atol=1e-4)
+    with pytest.raises(ValueError, match="one net from scratch"):
+        TrainConfig(action_features="task", members=2).resolved()
