@@ -41,6 +41,9 @@ from b2ff_policy.selector.linear import choose
 
 OFFSETS = (-1, 0, 1, 2, 4)
 OUTER_SEED = 1000  # the outer folds' hash seed, apart from the inner folds' and the held-out part's
+# the floor's learners as the shipped selectors were chosen (results/selector_cv.md, 2026-12-17 11:19): all
+# but the full App. C net ("appc", 6.2M parameters, minutes per fit), which that run left out
+DEFAULT_LEARNERS = tuple(n for n in learners() if n != "appc")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,7 +56,7 @@ class GainConfig:
     folds: int = 5  # select-selector's inner CV folds
     holdout: float = 0.2  # select-selector's held-out init states, inside each outer training part
     seed: int = 0
-    learners: tuple[str, ...] = ()  # empty: every learner of the floor (selector.cv.learners)
+    learners: tuple[str, ...] = ()  # empty: DEFAULT_LEARNERS
     baseline: tuple[Path, ...] = ()  # label dirs of the shipped policy: b2ff-abstain minus its no-fix per instance
     resamples: int = 10_000  # bootstrap resamples over init states
     out: Path = Path("runs/deployable_gain")
@@ -155,7 +158,7 @@ def deployable_gain(cfg: GainConfig, progress: Callable[[str], None] = print) ->
     groups = [g for g in groups if g.no_fix_rate is not None]
     if not groups:
         raise ValueError(f"no recovery groups with no-fix outcomes in {', '.join(map(str, cfg.labels))}")
-    names = list(cfg.learners) or list(learners())
+    names = list(cfg.learners or DEFAULT_LEARNERS)
     table = learners()
     baseline = _baseline_no_fix(cfg.baseline)
     rows: list[dict[str, Any]] = []
