@@ -34,6 +34,10 @@ class DemoArrays:
     n_demos: int
     placements: str = "init-states"  # how the demos' start states were drawn (collect-demos --placements)
     cdf: NDArray[np.float64] | None = None  # (N,) cumulative row probabilities (None: rows uniform)
+    nominal: NDArray[np.bool_] | None = None  # (N,) rows of clean demos (no DART noise, not a takeover)
+    # (N,) rows that may serve as an action-head goal (train-policy --familiar-goals, ``familiar_rows``);
+    # None: every row. A sample whose goal row is not familiar gets weight 0 in the action loss.
+    familiar: NDArray[np.bool_] | None = None
 
     def sample(
         self,
@@ -66,6 +70,7 @@ class DemoArrays:
         pad[..., 6] = self.actions[last, 6][:, None]  # hold the gripper, do not move the arm
         a = np.where(inside[..., None], a, pad)
         x, x_next, x_goal = self.x[i], self.x[nxt], self.x[goal]
+        weight = None if self.familiar is None else self.familiar[goal].astype(np.float32)
         if shift_xy > 0:
             if xy_masks is None:
                 raise ValueError("shift_xy needs xy_masks")
@@ -73,7 +78,10 @@ class DemoArrays:
             m = xy_masks[self.task[i]]  # (B, 2, F)
             shift = d[:, 0:1] * m[:, 0] + d[:, 1:2] * m[:, 1]
             x, x_next, x_goal = x + shift, x_next + shift, x_goal + shift
-        return {"x": x, "next": x_next, "goal": x_goal, "actions": a, "task": self.task[i]}
+        out = {"x": x, "next": x_next, "goal": x_goal, "actions": a, "task": self.task[i]}
+        if weight is not None:
+            out["weight"] = weight
+        return out
 
 
 def load_suite_demos(path: Path, spec: FeatureSpec, task_counts: dict[int, tuple[int, int]]) -> DemoArrays:
@@ -85,7 +93,7 @@ def load_suite_demos(path: Path, spec: FeatureSpec, task_counts: dict[int, tuple
             f"{path} not found: run `b2ff collect-demos` (takeover demos: `b2ff collect-takeovers`) first; "
             "the README says how"
         )
-    xs, acts, tasks, starts, ends = [], [], [], [], []
+    xs, acts, tasks, starts, ends, clean = [], [], [], [], [], []
     instructions: dict[int, str] = {}
     row = 0
     with h5py.File(path, "r") as f:
@@ -103,6 +111,7 @@ def load_suite_demos(path: Path, spec: FeatureSpec, task_counts: dict[int, tuple
             tasks.append(np.full(n, t, np.int64))
             starts.append(np.full(n, row, np.int64))
             ends.append(np.full(n, row + n, np.int64))
+            clean.append(np.full(n, float(g.attrs.get("noise_std", 0.0)) == 0.0))
             row += n
     if not xs:
         raise ValueError(f"{path} holds no demos")
@@ -115,6 +124,7 @@ def load_suite_demos(path: Path, spec: FeatureSpec, task_counts: dict[int, tuple
         instructions=instructions,
         n_demos=len(keys),
         placements=placements,
+        nominal=np.concatenate(clean),
     )
 
 
@@ -143,7 +153,35 @@ def concat_demos(parts: list[DemoArrays], shares: list[float] | None = None) -> 
         instructions=instructions,
         n_demos=sum(p.n_demos for p in parts),
         placements="+".join(dict.fromkeys(p.placements for p in parts)),
+        nominal=None if any(p.nominal is None for p in parts) else np.concatenate([p.nominal for p in parts]),
         cdf=None
         if shares is None
         else np.cumsum(np.concatenate([np.full(len(p.x), w / len(p.x)) for p, w in zip(parts, shares, strict=True)])),
     )
+
+
+def familiar_rows(
+    data: DemoArrays, sd: NDArray[np.floating], chunk: int, quantile: float = 0.9, block: int = 4096
+) -> tuple[NDArray[np.bool_], float]:
+    """Issue 39, lever 4 ("goals filtered to familiar states", B2FF-aware training): which rows are familiar,
+    i.e. within tau of the nearest nominal row of the same task in standardised features (``x / sd``), tau
+    the ``quantile`` of the nominal rows' one-chunk displacements |x_{t+L} - x_t| / sd (fixed in advance).
+    Nominal rows are familiar by definition. Returns (familiar (N,), tau)."""
+    import torch
+
+    if data.nominal is None or not data.nominal.any():
+        raise ValueError("familiar goals need nominal rows (clean demos: noise_std 0)")
+    z = torch.from_numpy(np.asarray(data.x / sd, np.float32))
+    idx = np.arange(len(data.x))
+    nxt = np.minimum(idx + chunk, data.end - 1)
+    nom = np.flatnonzero(data.nominal)
+    tau = float(np.quantile(torch.linalg.norm(z[nxt[nom]] - z[nom], dim=1).numpy(), quantile))
+    out = data.nominal.copy()
+    for t in np.unique(data.task):
+        ref = z[torch.from_numpy(np.flatnonzero(data.nominal & (data.task == t)))]
+        rows = np.flatnonzero(~data.nominal & (data.task == t))
+        for k in range(0, len(rows), block):
+            r = rows[k : k + block]
+            if len(ref):
+                out[r] = torch.cdist(z[torch.from_numpy(r)], ref).min(dim=1).values.numpy() <= tau
+    return out, tau

@@ -49,6 +49,10 @@ class TrainConfig:
     # both | absolute | relative (features.py) | task (task_centric.py): what the action head reads
     action_features: str = "both"
     shift_xy: float = 0.0  # translation augmentation (m): scene moved by U(+-shift_xy) in x, y per sample
+    # issue 39 lever 4 (B2FF-aware training, reported apart): the action head learns only from goals within
+    # tau of a nominal demo state of the task (tau: the familiar_quantile of nominal one-chunk displacements)
+    familiar_goals: bool = False
+    familiar_quantile: float = 0.9
     hidden: int = 256  # MLP width
     depth: int = 3  # hidden layers per head
     chunk_length: int = 10  # L
@@ -77,6 +81,8 @@ class TrainConfig:
             raise ValueError(f"extra_share must be in [0, 1] and needs extra_demos, not {self.extra_share}")
         if self.members < 1:
             raise ValueError(f"members must be >= 1, not {self.members}")
+        if not 0.0 < self.familiar_quantile <= 1.0:
+            raise ValueError(f"familiar_quantile must be in (0, 1], not {self.familiar_quantile}")
         if not self.shift_xy >= 0:
             raise ValueError(f"shift_xy must be >= 0, not {self.shift_xy}")
         cfg = self
@@ -138,6 +144,8 @@ def train_policy(cfg: TrainConfig) -> Path:
     if cfg.extra_share is not None:  # the extra share split over the extra parts by their rows
         n_extra = sum(len(p.x) for p in parts[1:])
         shares = [1.0 - cfg.extra_share] + [cfg.extra_share * len(p.x) / n_extra for p in parts[1:]]
+    for p in parts[1:]:  # takeover demos start from the policy's own failures: not nominal
+        p.nominal = np.zeros(len(p.x), bool)
     data = concat_demos(parts, shares)
     torch.set_num_threads(cfg.threads)
     from b2ff_policy.reference.task_centric import TASK, TaskModelConfig, suite_task_slots
@@ -161,6 +169,17 @@ def train_policy(cfg: TrainConfig) -> Path:
     xy_masks = np.stack([world_xy_masks(spec, counts[t][0]) for t in range(len(instructions))])
     t0 = time.perf_counter()
     norm = _normalisation(data, cfg.chunk_length)
+    familiar = None
+    if cfg.familiar_goals:
+        from b2ff_policy.reference.data import familiar_rows
+
+        data.familiar, tau = familiar_rows(data, norm["sd"].numpy(), cfg.chunk_length, cfg.familiar_quantile)
+        familiar = {
+            "tau": tau,
+            "rows_familiar": float(data.familiar.mean()),
+            "rows_nominal": float(data.nominal.mean()),
+        }
+        print(f"familiar goals: tau {tau:.3f}, {100 * familiar['rows_familiar']:.1f}% of rows familiar")
     starts = _init_states(cfg.init, name, mcfg) if cfg.init is not None else [None] * cfg.members
     nets, member_losses = [], []
     for k in range(cfg.members):
@@ -193,6 +212,7 @@ def train_policy(cfg: TrainConfig) -> Path:
             "sources": [demo_source(d / f"{name}.hdf5") for d in (cfg.demos, *cfg.extra_demos)],
         },
         **({"init_fingerprint": checkpoint_fingerprint(cfg.init)} if cfg.init is not None else {}),
+        **({"familiar_goals": familiar} if familiar is not None else {}),
         "final_losses": losses,  # the members' mean
         **({"member_final_losses": member_losses} if cfg.members > 1 else {}),
         "train_seconds": round(time.perf_counter() - t0, 1),
@@ -278,7 +298,11 @@ def _fit(
             b["goal"] = b["goal"] + torch.randn(b["goal"].shape) * (cfg.goal_noise * net.sd)
         pred_next = net.future(b["x"], b["task"])
         l_fut = (((pred_next - b["next"]) / net.dsd) ** 2).mean()
-        l_act = ((net.actions(b["x"], b["goal"], b["task"]) - b["actions"]) ** 2).mean()
+        if "weight" in b:  # familiar goals: unfamiliar goals weigh 0 in the action loss
+            per = ((net.actions(b["x"], b["goal"], b["task"]) - b["actions"]) ** 2).mean((1, 2))
+            l_act = (per * b["weight"]).sum() / b["weight"].sum().clamp(min=1.0)
+        else:
+            l_act = ((net.actions(b["x"], b["goal"], b["task"]) - b["actions"]) ** 2).mean()
         loss = l_fut + l_act
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -338,3 +338,42 @@ def test_task_centric_action_head_reads_only_the_tasks_objects(tmp_path):
     assert not np.allclose(p.act(moved, Milestone(payload=v.payload + shift)), a0, atol=1e-4)
     with pytest.raises(ValueError, match="one net from scratch"):
         TrainConfig(action_features="task", members=2).resolved()
+
+
+def test_familiar_goals_keep_goals_near_nominal_states_and_train(tmp_path):
+    """--familiar-goals (issue 39, lever 4): a noisy demo's rows count as goals only within tau (the 90th
+    percentile of nominal one-chunk displacements) of a nominal row of the same task."""
+    from b2ff_policy.reference.data import DemoArrays, familiar_rows
+
+    T, L = 30, 5
+    line = np.linspace(0, 1, T)[:, None] * np.ones((1, 4))
+    x = np.concatenate([line, line + 0.01, line + 5.0]).astype(np.float32)  # nominal, near, far
+    n = len(x)
+    starts = np.repeat([0, T, 2 * T], T)
+    data = DemoArrays(
+        x=x,
+        actions=np.zeros((n, 7), np.float32),
+        task=np.zeros(n, np.int64),
+        start=starts,
+        end=starts + T,
+        instructions={0: "t"},
+        n_demos=3,
+        nominal=np.arange(n) < T,
+    )
+    fam, tau = familiar_rows(data, np.ones(4), L)
+    assert tau == pytest.approx(2 * 5 / 29, rel=1e-5)  # |x_{t+5} - x_t| on the line: 5 steps of 1/29, 4 features
+    assert fam[:T].all() and fam[T : 2 * T].all() and not fam[2 * T :].any()
+    rng = np.random.default_rng(0)
+    assert "weight" not in data.sample(rng, 8, L, 1)  # the default path: no weights
+    data.familiar = fam
+    b = data.sample(np.random.default_rng(0), 64, L, 1)
+    goal_far = b["goal"][:, 0] > 4
+    assert goal_far.any() and (b["weight"][goal_far] == 0).all() and (b["weight"][~goal_far] == 1).all()
+    _fake_suite_file(tmp_path / "Object.hdf5")
+    out = train_policy(
+        TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "fam", familiar_goals=True)
+    )
+    meta = json.loads((out / "config.json").read_text())
+    assert meta["familiar_goals"]["rows_familiar"] == 1.0  # the fake demos are all clean
+    with pytest.raises(ValueError, match="familiar_quantile"):
+        TrainConfig(familiar_quantile=0.0).resolved()
