@@ -188,6 +188,17 @@ def _ci(v: list[float]) -> str:
     return f"{100 * np.mean(v):.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
 
 
+def _cells(rows: list[dict]) -> list[tuple[str, str, list[dict]]]:
+    """(suite, failure type, its rows) for every cell with rows, in suite then TYPES order."""
+    out = []
+    for suite in sorted({r["suite"] for r in rows}):
+        for t in TYPES:
+            rs = [r for r in rows if r["suite"] == suite and r["type"] == t]
+            if rs:
+                out.append((suite, t, rs))
+    return out
+
+
 def report(rows: list[dict], window: int) -> str:
     lines = [
         f"Distances in cm at the end of W = {window} chunks, mean [95 % bootstrap over instances]; 'hold − no-fix' "
@@ -196,22 +207,18 @@ def report(rows: list[dict], window: int) -> str:
         "| suite | failure type | instances | Δ | measure | at entry | after holding | after no-fix | hold − no-fix |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for suite in sorted({r["suite"] for r in rows}):
-        for t in TYPES:
-            rs = [r for r in rows if r["suite"] == suite and r["type"] == t]
-            if not rs:
-                continue
-            for off in (-1, 0, 1, 2, 4):
-                cs = [c for r in rs for c in r["candidates"] if c["offset"] == off]
-                for k in MEASURES:
-                    h = [c["hold"][k] for c in cs]
-                    if all(math.isnan(x) for x in h):
-                        continue
-                    lines.append(
-                        f"| {suite} | {t} | {len(cs)} | {off:+d} | {k} | {_ci([c['entry'][k] for c in cs])} | "
-                        f"{_ci(h)} | {_ci([c['no_fix'][k] for c in cs])} | "
-                        f"{_ci([c['hold'][k] - c['no_fix'][k] for c in cs])} |"
-                    )
+    for suite, t, rs in _cells(rows):
+        for off in (-1, 0, 1, 2, 4):
+            cs = [c for r in rs for c in r["candidates"] if c["offset"] == off]
+            for k in MEASURES:
+                h = [c["hold"][k] for c in cs]
+                if all(math.isnan(x) for x in h):
+                    continue
+                lines.append(
+                    f"| {suite} | {t} | {len(cs)} | {off:+d} | {k} | {_ci([c['entry'][k] for c in cs])} | "
+                    f"{_ci(h)} | {_ci([c['no_fix'][k] for c in cs])} | "
+                    f"{_ci([c['hold'][k] - c['no_fix'][k] for c in cs])} |"
+                )
     lines += [
         "",
         "The wrong milestone (the bank's farthest from Δ=0 in encode space), cm:",
@@ -219,17 +226,14 @@ def report(rows: list[dict], window: int) -> str:
         "| suite | failure type | instances | eef end: wrong vs Δ=0 held | measure | wrong held | Δ=0 held | no-fix |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for suite in sorted({r["suite"] for r in rows}):
-        for t in TYPES:
-            ws = [r["wrong"] for r in rows if r["suite"] == suite and r["type"] == t and "wrong" in r]
-            if not ws:
-                continue
-            for k in MEASURES:
-                lines.append(
-                    f"| {suite} | {t} | {len(ws)} | {_ci([w['path_change_eef'] for w in ws])} | {k} | "
-                    f"{_ci([w['hold'][k] for w in ws])} | {_ci([w['zero_held'][k] for w in ws])} | "
-                    f"{_ci([w['no_fix'][k] for w in ws])} |"
-                )
+    for suite, t, rs in _cells(rows):
+        ws = [r["wrong"] for r in rs if "wrong" in r]
+        for k in MEASURES if ws else ():
+            lines.append(
+                f"| {suite} | {t} | {len(ws)} | {_ci([w['path_change_eef'] for w in ws])} | {k} | "
+                f"{_ci([w['hold'][k] for w in ws])} | {_ci([w['zero_held'][k] for w in ws])} | "
+                f"{_ci([w['no_fix'][k] for w in ws])} |"
+            )
     lines += [
         "",
         "Bank accuracy: each imagined milestone v_m against the nominal run's state after m chunks (same init "
