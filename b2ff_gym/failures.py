@@ -96,6 +96,9 @@ def parse_failure(
 
     n_bins = len(FAILURE_BINS[ftype])
     fbin = options.get("bin")
+    size_key = "angle_deg" if ftype == "object_laydown" else "magnitude_m"
+    if fbin is None and options.get(size_key) is not None:  # a magnitude without a bin: the bin it falls in
+        fbin = _bin_of(ftype, size_key, options[size_key])
     if fbin is None:
         allowed_bins = (bins or {}).get(ftype, tuple(range(n_bins)))
         fbin = allowed_bins[int(u_bin * len(allowed_bins))]
@@ -141,6 +144,16 @@ def parse_failure(
     direction = options.get("direction_deg")
     direction = 360.0 * u_dir if direction is None else _check_number("direction_deg", direction, 0.0, 360.0)
     return FailureSpec(ftype, fbin, int(step), magnitude_m=mag, direction_deg=direction, object=obj)
+
+
+def _bin_of(ftype: str, key: str, value: Any) -> int:
+    """The first bin of ``ftype`` whose range holds ``value`` (a clear error when none does)."""
+    v = _check_number(key, value, -np.inf, np.inf)
+    for k, (lo, hi) in enumerate(FAILURE_BINS[ftype]):
+        if lo <= v <= hi:
+            return k
+    ranges = ", ".join(f"{k}: [{lo:g}, {hi:g}]" for k, (lo, hi) in enumerate(FAILURE_BINS[ftype]))
+    raise ValueError(f"failure {key} {value!r} is in none of the {ftype} bins ({ranges})")
 
 
 def in_bin(ftype: str, fbin: int, value: float) -> bool:

@@ -56,3 +56,21 @@ def test_restricting_types_and_bins():
 def test_bad_specs_raise(opts, match):
     with pytest.raises(ValueError, match=match):
         _parse(opts)
+
+
+def test_a_magnitude_without_a_bin_is_checked_against_the_bin_it_falls_in():
+    """Issue 40: {"type": "object_laydown", "angle_deg": 80} is bin 0 on every seed (it failed on 2 of seeds 0-5
+    with "outside [85, 100]" when the bin was drawn from the seed)."""
+    for seed in range(6):
+        s = _parse({"type": "object_laydown", "angle_deg": 80}, seed=seed)
+        assert (s.bin, s.angle_deg) == (0, 80.0)
+        g = _parse({"type": "gripper_xy", "magnitude_m": 0.09}, seed=seed)
+        assert (g.bin, g.magnitude_m) == (2, 0.09)
+    # the other draws do not move: the spec equals the one with the bin given
+    assert _parse({"type": "object_xy", "magnitude_m": 0.035}, seed=4) == _parse(
+        {"type": "object_xy", "bin": 1, "magnitude_m": 0.035}, seed=4
+    )
+    with pytest.raises(ValueError, match=r"in none of the object_xy bins \(0: \[0.01, 0.02\]"):
+        _parse({"type": "object_xy", "magnitude_m": 0.025})
+    with pytest.raises(ValueError, match=r"outside the allowed range \[85.0, 100.0\]"):
+        _parse({"type": "object_laydown", "bin": 1, "angle_deg": 80})  # a given bin still binds
