@@ -45,7 +45,9 @@ class LabelConfig:
     workers: int = 2  # processes, one env each
     seed: int = INSTANCE_SEED  # the committed files' seed
     cache: Path = Path("runs/instances/recoverability.jsonl")  # per-candidate results (resumable)
-    write: bool = True  # write the labelled files into b2ff_gym/data/instances/
+    # write the labelled files into b2ff_gym/data/instances/ (the benchmark's committed instances); off: the
+    # statistics only, so that no run rewrites package data unless asked
+    write: bool = False
     refresh: tuple[str, ...] = ()  # "Suite:task" whose cached results are recomputed (after an expert change)
 
 
