@@ -92,9 +92,11 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--control", required=True, help="ARM=DIR of the control's deployable_gain run")
     p.add_argument("--variants", nargs="+", required=True, help="ARM=DIR of each variant's run")
+    p.add_argument("--note", default="", help="a paragraph put above the tables (what the arms are, how made)")
     p.add_argument("--publish", action="store_true")
     args = p.parse_args()
-    show("variant_screen", report(_load(args.control), [_load(v) for v in args.variants]), args.publish)
+    text = report(_load(args.control), [_load(v) for v in args.variants])
+    show("variant_screen", (args.note.strip() + "\n\n" if args.note else "") + text, args.publish)
 
 
 if __name__ == "__main__":
