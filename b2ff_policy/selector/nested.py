@@ -139,8 +139,8 @@ def summarize(rows: Sequence[dict[str, Any]], resamples: int, seed: int) -> dict
             types[t] = {
                 "contexts": len(rt),
                 "no-fix": float(np.mean([r["no-fix"] for r in rt])),
-                "offsets": {
-                    o: float(np.mean(v))
+                "offsets": {  # keyed by str(offset): the same in memory and in gain.json
+                    str(o): float(np.mean(v))
                     if (v := [r["offsets"][o] - r["no-fix"] for r in rt if o in r["offsets"]])
                     else math.nan
                     for o in OFFSETS
@@ -249,7 +249,7 @@ def gain_markdown(summary: dict[str, Any]) -> str:
         for t, d in s["types"].items():
             lines.append(
                 f"| {suite} | {t} | {d['contexts']} | {100 * d['no-fix']:.1f} | "
-                + " | ".join(pc(d["offsets"][o]) for o in OFFSETS)
+                + " | ".join(pc(d["offsets"][str(o)]) for o in OFFSETS)
                 + " |"
             )
     return "\n".join(lines) + "\n"

@@ -73,7 +73,9 @@ def test_every_context_is_scored_once_in_the_fold_of_its_init_state(monkeypatch,
     assert all(len(v) == 1 for v in folds.values())
     assert len({r["outer_fold"] for r in rows}) == 5
     assert (tmp_path / "out" / "gain.md").exists()
-    assert json.loads((tmp_path / "out" / "gain.json").read_text())["summary"]["all"]["contexts"] == 60
+    saved = json.loads((tmp_path / "out" / "gain.json").read_text())
+    assert saved["summary"]["all"]["contexts"] == 60
+    assert nested.gain_markdown(saved) == (tmp_path / "out" / "gain.md").read_text()  # --done re-reads it
 
 
 def test_a_learnable_signal_gains_and_a_coin_does_not(monkeypatch, tmp_path):
@@ -85,7 +87,7 @@ def test_a_learnable_signal_gains_and_a_coin_does_not(monkeypatch, tmp_path):
     # nothing to learn across init states: no better than the constant, far below the LODO ceiling
     assert coin["G_b2ff-abstain"]["mean"] < 0.5
     assert coin["G_lodo"]["mean"] == pytest.approx(0.75)  # per context the best option is stable over draws
-    assert coin["types"]["object_xy"]["offsets"][-1] == pytest.approx(-0.25)  # offset -1 never succeeds
+    assert coin["types"]["object_xy"]["offsets"]["-1"] == pytest.approx(-0.25)  # offset -1 never succeeds
 
 
 def test_a_baseline_pairs_by_instance(monkeypatch, tmp_path):
