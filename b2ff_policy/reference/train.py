@@ -53,6 +53,10 @@ class TrainConfig:
     # tau of a nominal demo state of the task (tau: the familiar_quantile of nominal one-chunk displacements)
     familiar_goals: bool = False
     familiar_quantile: float = 0.9
+    # a floor on the features' normalisation sd (0: only constant features are left at sd 1). Features that
+    # barely move in the demos (a basket's pose: sd ~1e-6) otherwise scale any later change by up to 1e6 in
+    # the action head's input and in encode(); e.g. 0.01 = 1 cm / 0.01 of a rotation column
+    sd_floor: float = 0.0
     hidden: int = 256  # MLP width
     depth: int = 3  # hidden layers per head
     chunk_length: int = 10  # L
@@ -81,6 +85,8 @@ class TrainConfig:
             raise ValueError(f"extra_share must be in [0, 1] and needs extra_demos, not {self.extra_share}")
         if self.members < 1:
             raise ValueError(f"members must be >= 1, not {self.members}")
+        if not self.sd_floor >= 0:
+            raise ValueError(f"sd_floor must be >= 0, not {self.sd_floor}")
         if not 0.0 < self.familiar_quantile <= 1.0:
             raise ValueError(f"familiar_quantile must be in (0, 1], not {self.familiar_quantile}")
         if not self.shift_xy >= 0:
@@ -169,6 +175,8 @@ def train_policy(cfg: TrainConfig) -> Path:
     xy_masks = np.stack([world_xy_masks(spec, counts[t][0]) for t in range(len(instructions))])
     t0 = time.perf_counter()
     norm = _normalisation(data, cfg.chunk_length)
+    if cfg.sd_floor > 0:
+        norm["sd"] = norm["sd"].clamp(min=cfg.sd_floor)
     familiar = None
     if cfg.familiar_goals:
         from b2ff_policy.reference.data import familiar_rows

@@ -377,3 +377,22 @@ def test_familiar_goals_keep_goals_near_nominal_states_and_train(tmp_path):
     assert meta["familiar_goals"]["rows_familiar"] == 1.0  # the fake demos are all clean
     with pytest.raises(ValueError, match="familiar_quantile"):
         TrainConfig(familiar_quantile=0.0).resolved()
+
+
+def test_sd_floor_bounds_the_normalisation_and_zero_is_the_plain_recipe(tmp_path):
+    from safetensors.torch import load_file
+
+    _fake_suite_file(tmp_path / "Object.hdf5")
+    plain = train_policy(TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "plain"))
+    zero = train_policy(TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "z", sd_floor=0.0))
+    floor = train_policy(TrainConfig(suite="Object", preset="debug", demos=tmp_path, out=tmp_path / "f", sd_floor=0.05))
+    assert (plain / "model.safetensors").read_bytes() == (zero / "model.safetensors").read_bytes()
+    sd_plain, sd_floor = (
+        load_file(str(plain / "model.safetensors"))["sd"],
+        load_file(str(floor / "model.safetensors"))["sd"],
+    )
+    assert float(sd_plain.min()) < 0.05 and float(sd_floor.min()) >= 0.05
+    keep = sd_plain >= 0.05
+    assert np.array_equal(sd_plain[keep].numpy(), sd_floor[keep].numpy())
+    with pytest.raises(ValueError, match="sd_floor"):
+        TrainConfig(sd_floor=-1.0).resolved()
