@@ -172,7 +172,8 @@ def record(args: argparse.Namespace) -> int:
         _append("\n".join(texts), sys.argv)
         return 0
     rows, cmd = _board(args.out / "baseline", args.n, args.workers, args.code)
-    head = {"_meta": {"command": " ".join(cmd[1:]), "commit": _commit(args.code or Path.cwd()), "n": args.n}}
+    shown = [os.path.relpath(c) if os.path.isabs(c) else c for c in cmd[1:]]  # no machine paths in the file
+    head = {"_meta": {"command": " ".join(shown), "commit": _commit(args.code or Path.cwd()), "n": args.n}}
     with BASELINE.open("w") as f:
         f.write(json.dumps(head) + "\n")
         for r in sorted(rows, key=lambda r: (r["suite"], *_key(r))):
