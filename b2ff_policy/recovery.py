@@ -118,7 +118,8 @@ class RecoveryWrapper:
         self.ctx: RecoveryContext | None = None
         self.history: list[Observation] = []
         self.rng = np.random.default_rng(seed)
-        self._reach: float | None = None  # release="reached": the distance that counts as reached
+        # release="reached": (encode(v*), the distance to it that counts as reached), fixed at the entry
+        self._reach: tuple[np.ndarray, float] | None = None
         # (t, chunk) of the last decision point, not yet shown to an observing trigger with its result:
         # ``executed`` shows it at once (the chunk the env ran, after any action noise); otherwise the next
         # ``step`` does, with the policy's chunk
@@ -206,10 +207,9 @@ class RecoveryWrapper:
         policy's one-chunk step at o_f times ``reach_scale``, fixed when recovery starts)."""
         if self.config.release != "reached" or self.r == self.config.window or self._reach is None:
             return False
-        assert self.selection is not None and self.selection.milestone is not None
+        v, reach = self._reach
         z = np.asarray(self.policy.encode(obs), np.float64)  # type: ignore[union-attr]
-        v = np.asarray(self.policy.encode(self.selection.milestone), np.float64)  # type: ignore[union-attr]
-        return bool(np.linalg.norm(z - v) <= self._reach)
+        return bool(np.linalg.norm(z - v) <= reach)
 
     def would_trigger(self, obs: Observation, info: dict[str, Any] | None = None) -> bool:
         """Whether ``step(obs, info)`` would enter recovery now (no state changes; triggers answer the
@@ -283,8 +283,9 @@ class RecoveryWrapper:
         if self.config.release == "reached":  # the policy's own one-chunk step at o_f: the reach of v*
             p: Any = self.policy
             z = np.asarray(p.encode(obs), np.float64)
-            self._reach = self.config.reach_scale * float(np.linalg.norm(np.asarray(p.encode(p.predict(obs)[0])) - z))
-            entry["reach"] = self._reach
+            reach = self.config.reach_scale * float(np.linalg.norm(np.asarray(p.encode(p.predict(obs)[0])) - z))
+            self._reach = (np.asarray(p.encode(sel.milestone), np.float64), reach)
+            entry["reach"] = reach
             entry["released"] = None
 
 
