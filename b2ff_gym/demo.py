@@ -34,7 +34,7 @@ class DemoConfig:
     action_chunk: int = 10  # sim steps per decision (one rendered frame per chunk)
     horizon: int = 300  # sim steps per episode (the Goal suite's limit)
     failure_step: int = 10  # sim step of the injection (before the expert reaches the bowl)
-    seed: int = 0
+    seed: int = 0  # seeds the injected failures' draws and the random policy
     out: Path = Path("runs/demo")  # where MP4s and summary.json are written
 
 

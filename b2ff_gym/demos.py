@@ -24,14 +24,14 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 from tqdm import tqdm
 
 from b2ff_gym._libero import PHYSICS
+from b2ff_gym.flags import shown_default
 from b2ff_gym.jobs import JobPool, run_jobs, worker_env
-from b2ff_gym.render import render_camera
 from b2ff_gym.suites import get_suite, num_tasks, task_meta
 
 
@@ -40,17 +40,18 @@ class CollectConfig:
     """Collect successful scripted-expert demonstrations into one HDF5 file per suite."""
 
     suites: tuple[str, ...] = ("Object", "Spatial", "Goal", "Long")  # suites to collect
-    tasks: tuple[int, ...] = ()  # task ids (empty: every task of each suite)
+    tasks: Annotated[tuple[int, ...], shown_default("every task")] = ()  # task ids
     n_demos: int = 50  # successful demos per task (one per init state where possible)
     noise_levels: tuple[float, ...] = (0.0,)  # DART: Gaussian std on the executed arm action, cycled over demos
     refill_noise: float = 0.05  # std of the extra passes that refill init states whose clean attempt failed
     max_passes: int = 3  # passes over the init states before a task gives up
     workers: int = 2  # processes, one env each
     seed: int = 0  # base seed of the noise
-    out: Path = Path("runs/demos")  # <out>/<suite>.hdf5 and <out>/shards/
-    # "init-states": LIBERO's 50 standard init states (the evaluation ones); "sampled": fresh placements
-    # from LIBERO's own samplers (placement seed = PLACEMENT_SEED_BASE + slot), so the 50 stay held out
-    placements: str = "init-states"
+    # <out>/<suite>.hdf5 and <out>/shards/; the default is where train-policy, train-selector and dagger read
+    out: Path = Path("runs/demos_sampled")
+    # "sampled": fresh placements from LIBERO's own samplers (placement seed = PLACEMENT_SEED_BASE + slot),
+    # so LIBERO's 50 standard init states (the evaluation ones) stay held out; "init-states": those 50
+    placements: str = "sampled"
     # the simulator's physics: exact (bitwise LIBERO's) | split (~2x faster, not the same bits: README
     # "Physics"); the demo file records it
     physics: str = "exact"
@@ -62,11 +63,11 @@ class RenderConfig:
 
     suites: tuple[str, ...] = ("Goal",)  # suites whose demo file is rendered
     cameras: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")  # MuJoCo camera names
-    height: int = 128
-    width: int = 128
+    height: int = 128  # image height (px)
+    width: int = 128  # image width (px)
     every: int = 1  # render every k-th step (e.g. 10 = decision points of L=10 chunks)
     max_demos: int | None = None  # cap per suite (None: all)
-    out: Path = Path("runs/demos")  # where <suite>.hdf5 is read and the image file written
+    out: Path = Path("runs/demos_sampled")  # where <suite>.hdf5 is read and the image file written
 
 
 # ---------------------------------------------------------------------- one episode
@@ -396,6 +397,7 @@ def render_demos(cfg: RenderConfig) -> list[Path]:
     import h5py
 
     from b2ff_gym.env import B2FFLiberoEnv
+    from b2ff_gym.render import render_camera
 
     written = []
     for s in cfg.suites:

@@ -17,11 +17,12 @@ import hashlib
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 
 from b2ff_gym.failures import parse_failure
+from b2ff_gym.flags import shown_default
 from b2ff_gym.instances import (
     INSTANCE_DIR,
     INSTANCE_SEED,
@@ -48,7 +49,8 @@ class LabelConfig:
     # write the labelled files into b2ff_gym/data/instances/ (the benchmark's committed instances); off: the
     # statistics only, so that no run rewrites package data unless asked
     write: bool = False
-    refresh: tuple[str, ...] = ()  # "Suite:task" whose cached results are recomputed (after an expert change)
+    # "Suite:task" whose cached results are recomputed (after an expert change)
+    refresh: Annotated[tuple[str, ...], shown_default("none")] = ()
 
 
 def _key(inst: dict[str, Any]) -> str:

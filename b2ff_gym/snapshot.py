@@ -15,13 +15,14 @@ import numbers
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
-import mujoco
 import numpy as np
 
 from b2ff_gym import npz_tree
 from b2ff_gym.failures import FailureSpec
 
-_STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+# mujoco is imported where a sim is touched: the protocol and helpers here are imported by modules that
+# a serving box loads without a simulator (README "Install").
+_STATE_SPEC_NAME = "mjSTATE_INTEGRATION"
 _OBSERVABLE_FIELDS = ("_time_since_last_sample", "_current_delay", "_current_observed_value", "_sampled")
 _ENV_FIELDS = ("timestep", "cur_time", "done")
 
@@ -97,10 +98,13 @@ def _set_vars(obj: Any, values: dict[str, Any]) -> None:
 
 def capture(raw_env: Any) -> SimSnapshot:
     """Snapshot of a LIBERO ``ControlEnv`` (its ``.env`` is the robosuite env)."""
+    import mujoco
+
+    spec = getattr(mujoco.mjtState, _STATE_SPEC_NAME)
     env = raw_env.env
     model, data = env.sim.model._model, env.sim.data._data
-    state = np.empty(mujoco.mj_stateSize(model, _STATE_SPEC), dtype=np.float64)
-    mujoco.mj_getState(model, data, state, _STATE_SPEC)
+    state = np.empty(mujoco.mj_stateSize(model, spec), dtype=np.float64)
+    mujoco.mj_getState(model, data, state, spec)
     robot = env.robots[0]
     return SimSnapshot(
         mj_state=state,
@@ -120,11 +124,14 @@ def capture(raw_env: Any) -> SimSnapshot:
 
 def restore(raw_env: Any, snap: SimSnapshot) -> None:
     """Put ``raw_env`` back into exactly the state of ``snap`` (same task model required)."""
+    import mujoco
+
+    spec = getattr(mujoco.mjtState, _STATE_SPEC_NAME)
     env = raw_env.env
     model, data = env.sim.model._model, env.sim.data._data
-    if snap.mj_state.shape != (mujoco.mj_stateSize(model, _STATE_SPEC),):
+    if snap.mj_state.shape != (mujoco.mj_stateSize(model, spec),):
         raise ValueError("snapshot was taken on a different MuJoCo model (task)")
-    mujoco.mj_setState(model, data, snap.mj_state, _STATE_SPEC)
+    mujoco.mj_setState(model, data, snap.mj_state, spec)
     model.site_rgba[:] = snap.site_rgba
     if snap.body_pos is not None:
         model.body_pos[:] = snap.body_pos
@@ -133,7 +140,7 @@ def restore(raw_env: Any, snap: SimSnapshot) -> None:
     # free-joint quaternions in qpos and rewrites the solver warm-start, and either would make the
     # restored branch differ from the original in the last bits.
     mujoco.mj_forward(model, data)
-    mujoco.mj_setState(model, data, snap.mj_state, _STATE_SPEC)
+    mujoco.mj_setState(model, data, snap.mj_state, spec)
     robot = env.robots[0]
     _set_vars(robot.controller, snap.controller)
     _set_vars(robot, snap.robot)

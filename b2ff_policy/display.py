@@ -118,13 +118,13 @@ def bank_filmstrip(
 class ShowBankConfig:
     """Imagine a familiar-future bank from an init state and save it as a filmstrip PNG."""
 
-    suite: str = "Object"
-    task: int = 0
+    suite: str = "Object"  # Object, Spatial, Goal or Long
+    task: int = 0  # task id in the suite
     init_state: int = 0  # standard LIBERO init state id
     policy: str = "reference"  # policy spec (b2ff_policy.policies), e.g. reference,checkpoint=runs/policy/{suite}
     bank: BankConfig = BankConfig()  # M: milestones shown (--bank.size); the offsets are not used here
     executed: bool = True  # add a second row: the nominal policy's real frames at the same chunk indices
-    camera_size: int = 128
+    camera_size: int = 128  # side of the rendered frames (px)
     out: Path | None = None  # PNG (default: runs/show/<suite>_t<task>_i<init>_bank.png)
 
 

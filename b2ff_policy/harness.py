@@ -25,11 +25,12 @@ import dataclasses
 import hashlib
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 
 from b2ff_gym._libero import PHYSICS
+from b2ff_gym.flags import shown_default
 from b2ff_gym.instances import failure_of
 from b2ff_gym.snapshot import find_snapshotable
 from b2ff_policy.draws import DRAW_FROM, ActionNoise, draw_seed
@@ -45,6 +46,7 @@ from b2ff_policy.protocol import (
 from b2ff_policy.recovery import RecoveryConfig, RecoveryWrapper, check_actions_only
 from b2ff_policy.rollout import Episode, EpisodeHooks, check_chunk_length, run_episode, start_episode
 from b2ff_policy.rules import NoFix, SelectionRule, make_rule, rule_options
+from b2ff_policy.selector.rule import selector_path
 from b2ff_policy.triggers import ReportsValues, Trigger, make_trigger, trigger_options
 
 BRANCHING = ("auto", "on", "off")
@@ -55,18 +57,22 @@ PHYSICS_FROM = ("start", "trigger")
 class EvalConfig:
     """What one harness run compares, and under which recovery protocol."""
 
-    rules: tuple[str, ...] = ()  # registered rule names (rules.RULES); empty: every one, the oracle last
+    # registered rule names (rules.RULES); empty: every one, the oracle last
+    rules: Annotated[tuple[str, ...], shown_default("every rule")] = ()
     trigger: str = "controlled"  # registered trigger name (triggers.TRIGGERS)
     # the online trigger's calibration dir (b2ff calibrate-trigger; default: the shipped one, if it was
     # calibrated for this policy)
     trigger_calibration: str | None = None
-    trigger_metrics: tuple[str, ...] = ()  # the metrics the online trigger ORs instead of the suite's enabled set
+    # the metrics the online trigger ORs instead of the suite's enabled set
+    trigger_metrics: Annotated[tuple[str, ...], shown_default("the suite's")] = ()
     trigger_delay: int | None = None  # the delayed trigger's env steps after the injection (default: its own)
     recovery: RecoveryConfig = RecoveryConfig()  # M, Delta, W, history (paper Sec. 4.1)
     seed: int = 0  # the policy's seed and, with the instance id, the rules' rng (rule_seed)
     branching: str = "auto"  # shared-prefix branching: auto (on for a deterministic policy) | on | off
-    # the b2ff rule's selector checkpoint dir (default: the shipped one, if trained for this policy)
-    selector: str | None = None
+    # the learned rules' selectors: a selector dir (both rules), a select-selector output (one dir per rule
+    # inside), or b2ff=DIR b2ff-abstain=DIR; default: the shipped one if made for this policy, else
+    # runs/selector_select/<rule> if that was
+    selector: Annotated[tuple[str, ...], shown_default("shipped, else runs/selector_select")] = ()
     draws: int = 1  # K runs per instance: draw 0 is the run without noise, draws j > 0 add action noise
     draw_sigma: float = 1e-3  # sigma of the N(0, sigma^2) added to each executed action in draws j > 0
     # where that noise starts: trigger (the controlled trigger's decision point: the failure context is
@@ -321,7 +327,10 @@ def run_instance(
     """
     bound = {"policy": policy, "suite": instance.get("suite")}
     # unknown names fail before any episode
-    rules = {r: make_rule(r, **bound, **rule_options(r, selector=config.selector)) for r in config.rule_names()}
+    rules = {
+        r: make_rule(r, **bound, **rule_options(r, selector=selector_path(config.selector, r)))
+        for r in config.rule_names()
+    }
     if not is_foresight(policy):
         check_actions_only(policy, list(rules))
     check_chunk_length(env, policy)
@@ -358,7 +367,7 @@ def run_recovery_episode(
 def _unbranched(
     env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, rule: str, bound: dict, draw: _Draw
 ) -> dict:
-    made = make_rule(rule, **bound, **rule_options(rule, selector=config.selector))
+    made = make_rule(rule, **bound, **rule_options(rule, selector=selector_path(config.selector, rule)))
     w = RecoveryWrapper(policy, made, config.make_trigger(bound), config.recovery, trace=config.trace)
     return {**run_recovery_episode(env, w, instance, seed=config.seed, draw=draw), "rule": rule}
 

@@ -54,6 +54,7 @@ from b2ff_policy.harness import EvalConfig
 from b2ff_policy.policies import PolicySpec, make_policy, resolve_factory
 from b2ff_policy.rules import is_deployable
 from b2ff_policy.runs import machine, one_torch_thread, row_key
+from b2ff_policy.selector.rule import LEARNED  # the rules that need a selector made for the policy
 from b2ff_policy.trace import TRACE_FILE, write_trace
 from b2ff_policy.triggers import CONTROLLED, parse_rule_label, rule_label
 
@@ -66,13 +67,19 @@ ENTRY_CACHE = "runs/entry_cache"
 class LeaderboardConfig:
     """Compare selection rules on held-out failure instances.
 
-    Presets: --preset quick (the default), full (every test instance, no videos), regression (6 per
-    suite, no videos). The recovery protocol (paper Sec. 4.1) is set with --recovery.bank.size (M),
-    --recovery.bank.offsets (Delta), --recovery.window (W) and --recovery.history (|H_f|).
+    The recovery protocol (paper Sec. 4.1) is set with --recovery.bank.size (M), --recovery.bank.offsets
+    (Delta), --recovery.window (W) and --recovery.history (|H_f|).
     """
 
-    # default: every suite with a shipped checkpoint for the reference policy, else all four
-    suites: tuple[str, ...] = ()
+    # named defaults, which the other flags override: quick (12 test instances over the suites, a video
+    # per suite) | full (every test instance, no videos) | regression (6 per suite, no videos). In Python:
+    # LEADERBOARD_PRESETS[name]; this field only records which one a run started from
+    preset: str = "quick"
+
+    # suites to run: the reference policy on its shipped checkpoints has them all
+    suites: Annotated[
+        tuple[str, ...], tyro.conf.arg(help_behavior_hint="(default: the shipped suites for reference, else all four)")
+    ] = ()
     # policy spec: TARGET[,KEY=VALUE...], TARGET a registered name, an entry point or module:factory;
     # "{suite}" in a value is the suite (b2ff_policy.policies), e.g. reference,checkpoint=runs/policy/{suite}
     policy: str = "reference"
@@ -100,6 +107,8 @@ class LeaderboardConfig:
     controlled_rows: bool = True
 
     def validate(self) -> None:
+        if self.preset not in LEADERBOARD_PRESETS:
+            raise ValueError(f"preset {self.preset!r} is not one of {', '.join(LEADERBOARD_PRESETS)}")
         if self.backend not in BACKENDS:
             raise ValueError(f"backend {self.backend!r} is not one of {', '.join(BACKENDS)}")
         if self.n is not None and self.n < 0:
@@ -116,9 +125,9 @@ QUICK_TOTAL = 12  # the README main job: about 9 min on 2 cores with four suites
 # ``b2ff leaderboard --preset NAME`` (other flags override the preset's values)
 LEADERBOARD_PRESETS: dict[str, LeaderboardConfig] = {
     "quick": LeaderboardConfig(),  # the README main job: 12 test instances over the suites, 1 video per suite
-    "full": LeaderboardConfig(n=0, qualitative=0),  # every recoverable test instance (598 over four suites)
+    "full": LeaderboardConfig(preset="full", n=0, qualitative=0),  # every recoverable test instance (598)
     # the fixed quick board of benchmarks/board_regression.py: 6 instances per suite, no videos
-    "regression": LeaderboardConfig(n=6, qualitative=0),
+    "regression": LeaderboardConfig(preset="regression", n=6, qualitative=0),
 }
 
 
@@ -418,7 +427,12 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     return summary
 
 
-LEARNED = ("b2ff", "b2ff-abstain")  # the rules that need a selector trained for the policy
+def _selector_of(cfg: LeaderboardConfig, policy: Any, suite: str, rule: str) -> Path:
+    """The selector dir that learned ``rule`` uses on ``suite`` (``--selector``, else the defaults)."""
+    from b2ff_policy.selector.rule import find_selector, selector_path
+
+    label = PolicySpec.parse(cfg.policy).label(suite)
+    return find_selector(policy, suite, selector_path(cfg.eval.selector, rule), rule, label)
 
 
 def _with_selector(
@@ -429,7 +443,6 @@ def _with_selector(
     note (a third-party policy still gets its board)."""
     from b2ff_policy.protocol import is_foresight
     from b2ff_policy.recovery import check_actions_only, needs_foresight
-    from b2ff_policy.selector.rule import find_selector
 
     notes: list[str] = []
     if not is_foresight(policy_of(suites[0])):  # actions-only: no bank, so no-fix (and what needs no foresight)
@@ -445,7 +458,7 @@ def _with_selector(
         why = []
         for s in suites:
             try:
-                find_selector(policy_of(s), s, cfg.eval.selector, rule)
+                _selector_of(cfg, policy_of(s), s, rule)
             except ValueError as err:
                 why.append(str(err))
         if not why:
@@ -484,7 +497,7 @@ def _open_provenance(
     except that a directory without the file gets one. A suite's policy is made here (to fingerprint it)
     only where an earlier session of the same spec recorded one; the rest come from the rows."""
     from b2ff_policy.policies import fingerprint
-    from b2ff_policy.selector.rule import find_selector, selector_sha
+    from b2ff_policy.selector.rule import selector_sha
 
     old = provenance.read(cfg.out)
     if old is not None and not will_write:
@@ -493,7 +506,7 @@ def _open_provenance(
     known = {s for r in runs if r.get("policy") == cfg.policy for s in r.get("policies", {})}
     # a learned rule's policy was made by _with_selector already: its selector costs a hash
     selectors = {
-        rule: {s: selector_sha(find_selector(policy_of(s), s, cfg.eval.selector, rule)) for s in suites}
+        rule: {s: selector_sha(_selector_of(cfg, policy_of(s), s, rule)) for s in suites}
         for rule in LEARNED
         if rule in rules
     }
@@ -552,7 +565,7 @@ def _check_selectors(
     done: dict, rules: tuple[str, ...], policy_of: Callable[[str], Any], cfg: LeaderboardConfig, suites: list[str]
 ) -> None:
     """Refuse to resume into rows of a learned rule that another selector chose (its ``selector_sha``)."""
-    from b2ff_policy.selector.rule import find_selector, selector_sha
+    from b2ff_policy.selector.rule import selector_sha
 
     plain = {parse_rule_label(r)[0] for r in rules}
     for rule in LEARNED:
@@ -560,7 +573,7 @@ def _check_selectors(
             have = {
                 r.get("selector_sha") for k, r in done.items() if parse_rule_label(k[2])[0] == rule and r["suite"] == s
             } - {None}
-            now = selector_sha(find_selector(policy_of(s), s, cfg.eval.selector, rule)) if have else None
+            now = selector_sha(_selector_of(cfg, policy_of(s), s, rule)) if have else None
             if have - {now}:
                 raise ValueError(
                     f"{cfg.out / 'episodes.jsonl'} holds {rule!r} rows on {s} of another selector "

@@ -48,6 +48,8 @@ POLICIES: dict[str, Any] = {
     "remote": "b2ff_policy.remote.client:make_remote",
     # any openpi policy server, actions only (no-fix on the -Inject- envs): openpi,uri=ws://host:8000
     "openpi": "b2ff_policy.remote.openpi:make_openpi",
+    # the toy image-reading foresight VLA of README "Bring your own VLA" (numpy only; solves nothing)
+    "image-example": "b2ff_policy.examples.image_policy:make_policy",
 }
 
 

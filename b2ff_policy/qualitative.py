@@ -19,6 +19,7 @@ from b2ff_policy.protocol import Observation
 from b2ff_policy.rollout import EpisodeHooks, check_chunk_length, run_episode, start_episode
 from b2ff_policy.rules import is_deployable
 from b2ff_policy.runs import single_torch_thread
+from b2ff_policy.selector.rule import selector_path
 
 BAR = {"joint": (40, 170, 60), "action-only": (240, 140, 20)}
 
@@ -181,7 +182,7 @@ def write_qualitative(
                 for r in shown:
                     bound = {"policy": policy, "suite": s}
                     trigger = make_trigger(CONTROLLED, **bound)  # the controlled rows' episodes
-                    rule = make_rule(r, **bound, **rule_options(r, selector=cfg.eval.selector))
+                    rule = make_rule(r, **bound, **rule_options(r, selector=selector_path(cfg.eval.selector, r)))
                     w = RecoveryWrapper(policy, rule, trigger, cfg.eval.recovery)
                     ep = record_episode(env, w, inst, cfg.eval.seed)
                     mp4 = qdir / f"{inst['id']}_{r}.mp4"

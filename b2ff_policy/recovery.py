@@ -47,11 +47,11 @@ class RecoveryConfig:
     window: int = 5  # W: action-only chunks with v* held fixed
     history: int = 4  # |H_f|: observations kept at decision points
     retrigger: bool = False  # may a later trigger start another window? (off = the paper's protocol)
-    # when the hold ends: "window" (the paper's: all W chunks) | "reached" (issue 39: at most W, released
-    # at the first decision point where encode(o_t) is within reach_scale x the policy's own one-chunk
-    # step at o_f, |encode(v_f) - encode(o_f)| with v_f its foresight: a reached target stops overriding)
+    # when the hold ends: "window" (the paper's: all W chunks) | "reached" (at most W, released at the first
+    # decision point where encode(o_t) is within reach_scale x the policy's own one-chunk step at o_f,
+    # |encode(v_f) - encode(o_f)| with v_f its foresight: a reached target stops overriding)
     release: str = "window"
-    reach_scale: float = 1.0
+    reach_scale: float = 1.0  # with release=reached: "reached" is within this many one-chunk steps
 
     def validate(self) -> None:
         if self.window < 1 or self.history < 1:

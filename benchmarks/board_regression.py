@@ -134,6 +134,7 @@ def _pipelines(out: Path, parts: tuple[str, ...], workers: int, code: Path | Non
     if "demos" in parts:
         shutil.rmtree(out / "demos", ignore_errors=True)
         args = ["--suites", "Goal", "--tasks", "0", "--n-demos", "2", "--noise-levels", "0.0", "0.05"]
+        args += ["--placements", "init-states"]  # the baseline's mode (the default became sampled)
         _run([b2ff, "collect-demos", *args, *w, "--out", str(out / "demos")], code)
         res["demos"] = _h5_digest(out / "demos/Goal.hdf5")
     if "takeovers" in parts:

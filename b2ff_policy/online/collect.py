@@ -32,7 +32,7 @@ class CalibrateTriggerConfig:
     """Calibrate the online trigger (App. B.2) on a policy's successful nominal rollouts."""
 
     policy: str = "reference"  # policy spec (b2ff_policy.policies); its fingerprint binds the calibration
-    suites: tuple[str, ...] = ("Object", "Spatial", "Goal", "Long")
+    suites: tuple[str, ...] = ("Object", "Spatial", "Goal", "Long")  # suites to calibrate
     rollouts: int = 12  # nominal rollouts per task, placements CALIBRATION_SEED_BASE + 0 .. rollouts-1
     workers: int = 2  # processes, one env each
     runs: Path = Path("runs/trigger_calibration/rollouts.jsonl")  # the rollouts (resumable)

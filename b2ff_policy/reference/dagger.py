@@ -23,11 +23,12 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 
 from b2ff_gym.demos import shard_dir, write_h5_atomic
+from b2ff_gym.flags import shown_default
 from b2ff_gym.jobs import run_jobs
 from b2ff_policy.protocol import NominalPolicy
 from b2ff_policy.rollout import EpisodeHooks, run_episode
@@ -41,7 +42,7 @@ class TakeoverConfig:
 
     suite: str = "Goal"  # suite whose policy runs
     checkpoint: Path | None = None  # reference-policy dir (None: the shipped one of the suite)
-    tasks: tuple[int, ...] = ()  # task ids (empty: every task of the suite)
+    tasks: Annotated[tuple[int, ...], shown_default("every task")] = ()  # task ids
     rollouts: int = 20  # policy rollouts per task (placements TAKEOVER_SEED_BASE + 0 .. rollouts-1)
     takeovers: int = 2  # expert takeovers per rollout, from distinct decision points drawn uniformly
     # also take over from rollouts the policy solved on its own (off: only failed rollouts, where the

@@ -14,9 +14,11 @@ import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+
+from b2ff_gym.flags import shown_default
 
 PRESETS = ("default", "debug")
 
@@ -27,10 +29,10 @@ class TrainConfig:
 
     suite: str = "Object"  # Object, Spatial, Goal or Long
     preset: str = "default"  # "debug": 2 steps, tiny batch (CI smoke test)
-    demos: Path = Path("runs/demos")  # where <suite>.hdf5 from `b2ff collect-demos` lives
+    demos: Path = Path("runs/demos_sampled")  # where <suite>.hdf5 from `b2ff collect-demos` lives (its default)
     # more demo dirs holding <suite>.hdf5 in the same layout, trained on beside `demos` (e.g. the
     # expert-takeover demos of `b2ff collect-takeovers`)
-    extra_demos: tuple[Path, ...] = ()
+    extra_demos: Annotated[tuple[Path, ...], shown_default("none")] = ()
     # share of each batch drawn from `extra_demos` (rows uniform within each part); None: every row of
     # every demo file equally likely (takeover demos are short, so they would be a few % of the batches)
     extra_share: float | None = None
@@ -38,7 +40,7 @@ class TrainConfig:
     steps: int = 10000  # optimiser steps
     batch: int = 256  # samples per step
     lr: float = 1e-3  # AdamW peak learning rate (cosine decay to 0)
-    weight_decay: float = 1e-4
+    weight_decay: float = 1e-4  # AdamW weight decay
     hindsight_k: int = 1  # action-head goals x_{t+kL}, k uniform in 1..K (1: the next chunk only)
     # action-head goals perturbed by N(0, (goal_noise * sd)^2) per feature (sd: the features' spread), so
     # the head learns to steer toward goals it did not come from (a held milestone from an off-trajectory state)
@@ -49,10 +51,10 @@ class TrainConfig:
     # both | absolute | relative (features.py) | task (task_centric.py): what the action head reads
     action_features: str = "both"
     shift_xy: float = 0.0  # translation augmentation (m): scene moved by U(+-shift_xy) in x, y per sample
-    # issue 39 lever 4 (B2FF-aware training, reported apart): the action head learns only from goals within
-    # tau of a nominal demo state of the task (tau: the familiar_quantile of nominal one-chunk displacements)
+    # B2FF-aware training (shapes the action generator for B2FF; report it apart): the action head learns
+    # only from goals within tau of a nominal demo state of the task
     familiar_goals: bool = False
-    familiar_quantile: float = 0.9
+    familiar_quantile: float = 0.9  # tau: this quantile of the nominal demos' one-chunk displacements
     # a floor on the features' normalisation sd (0: only constant features are left at sd 1). Features that
     # barely move in the demos (a basket's pose: sd ~1e-6) otherwise scale any later change by up to 1e6 in
     # the action head's input and in encode(); e.g. 0.01 = 1 cm / 0.01 of a rotation column
@@ -60,7 +62,7 @@ class TrainConfig:
     hidden: int = 256  # MLP width
     depth: int = 3  # hidden layers per head
     chunk_length: int = 10  # L
-    seed: int = 0
+    seed: int = 0  # seeds the weights, batches and augmentation (member k: seed + k)
     # ensemble size: members trained on the same data with seeds seed, seed+1, ...; the policy averages
     # their foresight and action outputs (member 0 is exactly the members=1 checkpoint)
     members: int = 1

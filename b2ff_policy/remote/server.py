@@ -25,9 +25,10 @@ import http
 import logging
 import threading
 import time
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+import tyro
 
 from b2ff_policy.protocol import JittersMilestones, TaskInfo, capabilities, reset_policy
 from b2ff_policy.remote import wire
@@ -42,8 +43,10 @@ class ServeConfig:
 
     # policy spec: TARGET[,KEY=VALUE...] (b2ff_policy.policies), made once per served suite
     policy: str = "reference"
-    # suites to serve (default: the reference policy's shipped suites, else all four)
-    suites: tuple[str, ...] = ()
+    # suites to run: the reference policy on its shipped checkpoints has them all
+    suites: Annotated[
+        tuple[str, ...], tyro.conf.arg(help_behavior_hint="(default: the shipped suites for reference, else all four)")
+    ] = ()
     host: str = "127.0.0.1"  # loopback; 0.0.0.0 serves the network (then give an API key)
     port: int = 8000  # 0: any free port (printed)
     # name of the environment variable holding the API key (the key itself never goes on the command line)
@@ -193,7 +196,8 @@ class _Session:
         suite = req.get("suite", self.infer_suite)
         if suite is None:
             raise wire.WireError(
-                f"this server serves {', '.join(self.policies)}: send 'suite' with the request, or serve one suite"
+                f"this server serves {', '.join(self.policies)}: send 'suite' with the request, or start b2ff "
+                "serve with --infer-suite SUITE (the suite of an infer that names none), or serve one suite"
             )
         pol = self._copy("infer", suite)
         obs = wire.obs_from_wire({k: v for k, v in req.items() if k not in ("prompt", "suite")})

@@ -3,20 +3,23 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Annotated, Any
+
+import tyro
 
 
 @dataclasses.dataclass(frozen=True)
 class SelectorConfig:
     """Selector architecture (paper App. C defaults)."""
 
-    input_dims: tuple[tuple[str, int], ...] = (("Object", 64),)  # (suite, D of its policy's encode)
+    # (suite, D of its policy's encode); train-selector fills it from the label groups' features
+    input_dims: Annotated[tuple[tuple[str, int], ...], tyro.conf.Suppress] = (("Object", 64),)
     step_hidden: int = 512  # g_step's hidden width
     width: int = 256  # every hidden state
     latents: int = 16  # context latent slots
-    heads: int = 8
-    dropout: float = 0.1
-    mlp_ratio: float = 4.0
+    heads: int = 8  # attention heads
+    dropout: float = 0.1  # in every block
+    mlp_ratio: float = 4.0  # a block's MLP width over its model width
     context_blocks: int = 2  # latent self-attention blocks after the cross-attention
     candidate_blocks: int = 2  # (self-attention, cross-attention to the latents) pairs
     # a learned embedding of each candidate's offset delta, added to its pair token (the paper does not
@@ -24,7 +27,7 @@ class SelectorConfig:
     # on the train split's validation groups (benchmarks/results/selector_variants.md), and it is shipped
     offset_embedding: bool = True
     offsets: tuple[int, ...] = (-1, 0, 1, 2, 4)  # Delta, for the offset embedding's index
-    # b2ff-abstain (issue 26): a learned no-fix token as a sixth candidate slot (C_f + {no-fix}); masked
+    # b2ff-abstain: a learned no-fix token as a sixth candidate slot (C_f + {no-fix}); masked
     # (left out of the batch) the model scores C_f alone, as the paper's b2ff rule
     abstain_token: bool = False
 

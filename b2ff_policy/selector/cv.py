@@ -24,10 +24,11 @@ import json
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 
+from b2ff_gym.flags import shown_default
 from b2ff_policy.runs import single_torch_thread
 from b2ff_policy.selector.data import Group, key_fraction, split_by_init_state
 from b2ff_policy.selector.evaluate import AppCScorer
@@ -154,14 +155,18 @@ def fold_of(g: Group, folds: int, seed: int) -> int:
 @dataclasses.dataclass(frozen=True)
 class SelectConfig:
     """Choose the selectors of ``b2ff`` and ``b2ff-abstain`` by grouped CV, check them on held-out init
-    states, ship (issue 26)."""
+    states, ship. Reads collect-labels' default output; the leaderboard reads this one's (--out)."""
 
-    labels: tuple[Path, ...] = (Path("runs/labels/train_draws"),)  # collect-labels dirs, noise from the trigger
-    extra: tuple[Path, ...] = ()  # --draw-from start label dirs: neighbouring contexts, training only
-    folds: int = 5
+    labels: tuple[Path, ...] = (Path("runs/labels/train"),)  # collect-labels dirs (its default out), K >= 1 draws
+    # --draw-from start label dirs: neighbouring contexts, training only
+    extra: Annotated[tuple[Path, ...], shown_default("none")] = ()
+    folds: int = 5  # CV folds, grouped by (suite, task, init state)
     holdout: float = 0.2  # of the train init states, for the ship-or-fall-back decision
-    seed: int = 0
-    learners: tuple[str, ...] = ()  # empty: every one of ``learners()``
+    seed: int = 0  # seeds the folds, the held-out init states and the learners
+    # learners to compare (names in selector/cv.py learners())
+    learners: Annotated[tuple[str, ...], shown_default("every one")] = ()
+    # the chosen selectors, one dir per rule (<out>/b2ff, <out>/b2ff-abstain), and cv.md / cv.json:
+    # b2ff leaderboard reads it by default
     out: Path = Path("runs/selector_select")
 
 
@@ -285,6 +290,7 @@ def select_selector(cfg: SelectConfig) -> dict[str, Any]:
         "label_files": [str(p) for p in cfg.labels],
         "extra": [str(p) for p in cfg.extra],
         "policy_sha": shas,
+        "policy": {s: sorted({g.policy for g in groups if g.suite == s} - {""}) for s in suites},
         "groups": {"all": len(groups), "selection": len(sel), "held_out": len(held), "extra": len(extra)},
     }
     for mode, model in shipped.items():

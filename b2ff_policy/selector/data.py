@@ -48,6 +48,7 @@ class Group:
     f: int = 0
     source: str = ""  # the instance a --draw-from start context was drawn from (else the instance)
     outcomes: NDArray[np.float64] | None = None  # (K, C + 1) per draw: each candidate's success, then no-fix's
+    policy: str = ""  # the policy spec the labels were collected with (collect-labels --policy)
 
     def with_draws(self, k: int) -> Group:
         """The group as if only its first ``k`` draws had run (rates over those; the scaling study)."""
@@ -121,6 +122,7 @@ def load_groups(paths: Sequence[str | Path]) -> list[Group]:
                     init_state=int(a.get("init_state_id", -1)),
                     f=int(np.asarray(s.get("f", 0))),
                     source=str(a.get("source_instance", a["instance"])),
+                    policy=str(a.get("policy", "")),
                     outcomes=np.concatenate(
                         [
                             dl.astype(np.float64),

@@ -7,7 +7,8 @@ context. It is the leaderboard run with the rules ``no-fix`` and ``oracle`` on a
 default; ``test`` for evaluation only), so it resumes, fingerprints the policy and runs on the same
 pool and episode loop:
 
-    b2ff collect-labels --policy reference --split train --out runs/labels/train
+    b2ff collect-labels --policy reference --draws 2       # -> runs/labels/train
+    b2ff select-selector                                  # reads runs/labels/train
 
 Writes ``<out>/oracle_<suite>_<split>.hdf5`` (``b2ff_policy.oracle_data``: one group per context,
 attrs with instance id, failure type and bin, policy fingerprint, ``no_fix_success``),
@@ -27,6 +28,7 @@ import tyro
 from b2ff_policy.harness import EvalConfig
 from b2ff_policy.leaderboard import ENTRY_CACHE, LeaderboardConfig
 from b2ff_policy.provenance import LABELS_SCHEMA, schema_comment
+from b2ff_policy.recovery import RecoveryConfig
 
 LABEL_RULES = ("no-fix", "oracle")
 
@@ -34,25 +36,73 @@ LABEL_RULES = ("no-fix", "oracle")
 @dataclasses.dataclass(frozen=True)
 class LabelsConfig:
     """Collect the selector's counterfactual labels (paper App. D.3): no-fix and every candidate per context
-    (with --draws K, every candidate's outcome in every draw: soft labels)."""
+    (with --draws K, every candidate's outcome in every draw: soft labels). Next: b2ff select-selector (it
+    reads --out by default)."""
 
-    board: Annotated[LeaderboardConfig, tyro.conf.arg(name="")] = LeaderboardConfig(
-        split="train",
-        n=0,
-        qualitative=0,
-        eval=EvalConfig(rules=LABEL_RULES, entry_cache=ENTRY_CACHE),
-        out=Path("runs/labels/train"),
-        oracle_draws=True,
-    )
+    # suites to run: the reference policy on its shipped checkpoints has them all
+    suites: Annotated[
+        tuple[str, ...], tyro.conf.arg(help_behavior_hint="(default: the shipped suites for reference, else all four)")
+    ] = ()
+    # the policy whose labels these are (a spec, as for b2ff leaderboard); written into the label files,
+    # and a selector made from them serves this policy only
+    policy: str = "reference"
+    # instance split: train (for choosing selectors; the default) | test (evaluation only)
+    split: str = "train"
+    n: int = 0  # instances per suite, balanced over failure types; 0: every instance of the split
+    # K runs per context: draw 0 without noise, draws j > 0 with N(0, sigma^2) action noise from the
+    # trigger's decision point (every candidate's success rate over K: soft labels)
+    draws: int = 1
+    draw_sigma: float = 1e-3  # sigma of that noise
+    seed: int = 0  # the policy's seed and, with the instance id, the rules' rng
+    recovery: RecoveryConfig = RecoveryConfig()  # M, Delta, W, history (paper Sec. 4.1)
+    # exact (bitwise LIBERO's) | split (one forward per substep, ~2x faster: README "Physics")
+    physics: str = "exact"
+    # start (the whole episode in --physics) | trigger (the prefix exact, every branch in --physics)
+    physics_from: str = "start"
+    # the recovery-entry cache's directory (a rerun of an instance branches from its stored entry; None: off)
+    entry_cache: str | None = ENTRY_CACHE
+    workers: int = 2  # processes, one env each
+    backend: str = "process"  # process | ray
+    # where the label files (oracle_<suite>_<split>.hdf5), rows (episodes.jsonl, resumable),
+    # provenance.json and labels.md go
+    out: Path = Path("runs/labels/train")
+    # resume into rows made with other physics or another policy (provenance.json records the mix)
+    allow_mixed: bool = False
+
+    def board(self) -> LeaderboardConfig:
+        """The leaderboard run that collects these labels: the rules no-fix and oracle (in every draw)."""
+        return LeaderboardConfig(
+            suites=self.suites,
+            policy=self.policy,
+            split=self.split,
+            n=self.n,
+            eval=EvalConfig(
+                rules=LABEL_RULES,
+                recovery=self.recovery,
+                seed=self.seed,
+                draws=self.draws,
+                draw_sigma=self.draw_sigma,
+                physics=self.physics,
+                physics_from=self.physics_from,
+                entry_cache=self.entry_cache,
+            ),
+            workers=self.workers,
+            backend=self.backend,
+            qualitative=0,
+            oracle_draws=True,
+            out=self.out,
+            allow_mixed=self.allow_mixed,
+        )
 
 
-def collect_labels(cfg: LabelsConfig) -> dict[str, Any]:
-    """Run (or resume) the label board and write the per-suite label report; returns it."""
+def collect_labels(cfg: LabelsConfig | LeaderboardConfig) -> dict[str, Any]:
+    """Run (or resume) the label board and write the per-suite label report; returns it. A
+    ``LeaderboardConfig`` gives the board in full (its rules must hold no-fix and oracle)."""
     from b2ff_policy.leaderboard import run_leaderboard
     from b2ff_policy.oracle_data import label_mix, load_oracle_dataset
     from b2ff_policy.selector.ceiling import ceiling_markdown, label_ceiling
 
-    board = cfg.board
+    board = cfg.board() if isinstance(cfg, LabelsConfig) else cfg
     missing = [r for r in LABEL_RULES if r not in board.eval.rule_names()]
     if missing:
         raise ValueError(f"labels need the rules {', '.join(LABEL_RULES)}; --rules lacks {', '.join(missing)}")

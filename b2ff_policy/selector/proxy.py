@@ -28,9 +28,9 @@ BUCKETS = ((1, 2), (3, 4), (5, 8), (9, 16), (17, None))  # chunk-gap buckets (Ap
 class ProxyConfig:
     """Stage 1 (App. D.2)."""
 
-    epochs: int = 50
+    epochs: int = 50  # passes over the sampled anchors
     lr: float = 1e-3  # AdamW, cosine annealing to 0
-    weight_decay: float = 1e-4
+    weight_decay: float = 1e-4  # AdamW weight decay
     batch: int = 256  # anchors per step
     margin: float = 0.2  # alpha of the TCN triplet loss
     beta_gap: float = 0.3  # weight of the gap cross-entropy

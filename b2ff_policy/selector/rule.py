@@ -15,6 +15,7 @@ the suite, with another feature dim, or trained on another policy version raises
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,41 @@ from b2ff_policy.selection import Selection
 # the shipped selectors of the reference policy (one for the four suites), per rule
 SHIPPED = Path(__file__).resolve().parent.parent / "checkpoints" / "selectors" / "reference"
 SHIPPED_ABSTAIN = SHIPPED.parent / "reference-abstain"
+# what `b2ff select-selector` writes by default (one dir per rule): the leaderboard's next default
+SELECT_OUT = Path("runs/selector_select")
+LEARNED = ("b2ff", "b2ff-abstain")  # the rules that need a selector trained for the policy
+
+
+def selector_path(selector: str | Path | Sequence[str] | None, rule: str) -> Path | None:
+    """The selector dir that ``--selector`` names for ``rule`` (None: the default, see ``find_selector``).
+
+    ``--selector`` takes a selector dir (config.json: both learned rules use it), a ``select-selector``
+    output that holds one per rule (``DIR/b2ff``, ``DIR/b2ff-abstain``), or one dir per rule
+    (``b2ff=DIR b2ff-abstain=DIR``; a rule not named gets the default)."""
+    if selector is None or isinstance(selector, (str, Path)):
+        items = () if selector in (None, "") else (str(selector),)
+    else:
+        items = tuple(str(x) for x in selector)
+    per_rule: dict[str, str] = {}
+    plain = []
+    for item in items:
+        name, eq, where = item.partition("=")
+        if not eq:
+            plain.append(item)
+        elif name not in LEARNED:
+            raise ValueError(f"--selector {item!r}: {name!r} is not a learned rule ({', '.join(LEARNED)})")
+        else:
+            per_rule[name] = where
+    if len(plain) > 1:
+        raise ValueError(f"--selector takes one plain dir, or RULE=DIR per rule; got {', '.join(plain)}")
+    if rule in per_rule:
+        return Path(per_rule[rule])
+    if not plain:
+        return None
+    where = Path(plain[0])
+    if not (where / "config.json").exists() and (where / rule / "config.json").exists():
+        return where / rule  # a select-selector output
+    return where
 
 
 def _meta(path: Path) -> dict[str, Any]:
@@ -34,8 +70,8 @@ def _meta(path: Path) -> dict[str, Any]:
     return json.loads((path / "config.json").read_text())
 
 
-def selector_mismatch(path: str | Path, policy: Any, suite: str) -> str | None:
-    """Why the selector at ``path`` cannot serve ``policy`` on ``suite``, or None."""
+def selector_mismatch(path: str | Path, policy: Any, suite: str, label: str | None = None) -> str | None:
+    """Why the selector at ``path`` cannot serve ``policy`` (named ``label``, its spec) on ``suite``, or None."""
     from b2ff_policy.policies import fingerprint
 
     path = Path(path)
@@ -45,27 +81,42 @@ def selector_mismatch(path: str | Path, policy: Any, suite: str) -> str | None:
     dims = {s: int(d) for s, d in meta["model"]["input_dims"]}
     if suite not in dims:
         return f"the selector at {path} has no input layer for suite {suite!r} (it has {', '.join(dims)})"
+    fp = fingerprint(policy)
+    sha = fp["sha"]
+    trained = meta["lineage"]["policy_sha"].get(suite, [])
+    if sha not in trained:
+        specs = meta["lineage"].get("policy", {}).get(suite, [])
+        made_for = f"policy {' / '.join(map(repr, specs))} " if specs else "policy "
+        current = label or fp.get("class") or type(policy).__name__
+        return (
+            f"the selector at {path} was made for {made_for}(version {', '.join(trained) or '?'}) on {suite}, not "
+            f"for this one ({current!r}, version {sha}): collect labels with this policy and choose a selector "
+            "for it (b2ff collect-labels --policy SPEC, then b2ff select-selector), or pass --selector"
+        )
     if dims[suite] != int(policy.feature_dim):
         d = policy.feature_dim
         return f"the selector at {path} reads {dims[suite]}-d features on {suite}; the policy encodes {d}"
-    sha = fingerprint(policy)["sha"]
-    trained = meta["lineage"]["policy_sha"].get(suite, [])
-    if sha not in trained:
-        return (
-            f"the selector at {path} was trained on labels of policy version(s) {', '.join(trained) or '?'} on "
-            f"{suite}, not this one ({sha}): collect labels and train one for it (b2ff collect-labels, "
-            "b2ff train-selector), or pass --selector"
-        )
     return None
 
 
-def find_selector(policy: Any, suite: str, path: str | Path | None = None, rule: str = "b2ff") -> Path:
-    """The selector for (policy, suite): ``path`` if given, else the shipped one; a clear error otherwise."""
-    where = Path(path) if path is not None else (SHIPPED_ABSTAIN if rule == "b2ff-abstain" else SHIPPED)
-    why = selector_mismatch(where, policy, suite)
-    if why:
-        raise ValueError(f"rule {rule!r}: {why}")
-    return where
+def find_selector(
+    policy: Any, suite: str, path: str | Path | None = None, rule: str = "b2ff", label: str | None = None
+) -> Path:
+    """The selector for (policy, suite): ``path`` if given; else the shipped one if it was made for this
+    policy, else ``select-selector``'s default output for the rule (``runs/selector_select/<rule>``) if
+    that was; a clear error otherwise (naming each place tried)."""
+    if path is not None:
+        why = selector_mismatch(path, policy, suite, label)
+        if why:
+            raise ValueError(f"rule {rule!r}: {why}")
+        return Path(path)
+    tried = []
+    for where in ((SHIPPED_ABSTAIN if rule == "b2ff-abstain" else SHIPPED), SELECT_OUT / rule):
+        why = selector_mismatch(where, policy, suite, label)
+        if why is None:
+            return where
+        tried.append(why)
+    raise ValueError(f"rule {rule!r}: " + "; and ".join(tried))
 
 
 def selector_sha(path: str | Path) -> str:

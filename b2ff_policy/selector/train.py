@@ -31,30 +31,30 @@ PRESETS = ("default", "debug")
 class WarmStartConfig:
     """Stage 3a: supervised warm start, L_sup = BCE + grouped (App. D.4)."""
 
-    epochs: int = 20
+    epochs: int = 20  # passes over the training groups
     lr: float = 3e-4  # AdamW
-    weight_decay: float = 1e-4
+    weight_decay: float = 1e-4  # AdamW weight decay
     batch: int = 16  # groups
     clip: float = 1.0  # gradient norm
-    lam_bce: float = 1.0
-    lam_group: float = 1.0
+    lam_bce: float = 1.0  # weight of the per-candidate BCE in L_sup
+    lam_group: float = 1.0  # weight of the grouped (softmax over C_f) term in L_sup
 
 
 @dataclasses.dataclass(frozen=True)
 class FineTuneConfig:
     """Stage 3b: one-step actor-critic, L_ft = L_Q + L_actor + lambda_BC L_BC (App. D.5)."""
 
-    epochs: int = 8
-    steps_per_epoch: int = 200
+    epochs: int = 8  # epochs of steps_per_epoch steps
+    steps_per_epoch: int = 200  # optimiser steps per epoch
     lr: float = 1e-4  # AdamW, main parameters
     pair_lr_scale: float = 0.3  # the pair projector's lr multiplier; the step projector is frozen
-    weight_decay: float = 1e-4
-    batch: int = 16
-    clip: float = 1.0
-    # the paper learns alpha from 0.05 with no target entropy (minimising L_actor over alpha alone grows it
-    # without bound): we keep alpha fixed at 0.05
+    weight_decay: float = 1e-4  # AdamW weight decay
+    batch: int = 16  # groups
+    clip: float = 1.0  # gradient norm
+    # the actor's entropy temperature; the paper learns alpha from 0.05 with no target entropy (minimising
+    # L_actor over alpha alone grows it without bound): we keep alpha fixed at 0.05
     alpha: float = 0.05
-    lam_bc: float = 0.5
+    lam_bc: float = 0.5  # lambda_BC: weight of the behaviour-cloning term L_BC
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,17 +71,17 @@ class SelectorTrainConfig:
     warm: WarmStartConfig = WarmStartConfig()
     fine: FineTuneConfig = FineTuneConfig()
     fine_tune: bool = True  # run stage 3b after 3a
-    # issue 26: train on each option's success rate over draws (BCE on rates, the grouped objective on
-    # expected success); off: draw 0's labels, as before draws existed
+    # train on each option's success rate over draws (BCE on rates, the grouped objective on expected
+    # success); off: draw 0's labels
     soft_labels: bool = True
     # b2ff-abstain: a sixth slot, no-fix, as a learned token labelled with the no-fix rate
     abstain: bool = False
     val_fraction: float = 0.2  # of the train groups' instances, for model selection
-    seeds: tuple[int, ...] = (0, 1, 2)
+    seeds: tuple[int, ...] = (0, 1, 2)  # one model per seed; the best on validation is kept
     select_last: int = 3  # model selection: validation top-1 averaged over a stage's last epochs
     preset: str = "default"  # debug: 2 steps per stage (tests)
     threads: int = 1  # torch CPU threads (the float results depend on it)
-    out: Path = Path("runs/selector")
+    out: Path = Path("runs/selector")  # the selector dir (config.json + model.safetensors): --selector DIR
 
     def resolved(self) -> SelectorTrainConfig:
         if self.preset not in PRESETS:
@@ -273,6 +273,7 @@ def train_selector(cfg: SelectorTrainConfig) -> Path:
             "demos": [str(d) for d in cfg.demos] if cfg.proxy_init else [],
             "trajectories": len(trajs or []),
             "policy_sha": {s: sorted({g.policy_sha for g in groups if g.suite == s}) for s in dims},
+            "policy": {s: sorted({g.policy for g in groups if g.suite == s} - {""}) for s in dims},
             "groups": {"train": len(train), "val": len(val)},
             "val_instances": sorted({f"{g.suite}/{g.instance}" for g in val}),
         },

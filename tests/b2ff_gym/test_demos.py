@@ -19,7 +19,10 @@ TASK = ("Spatial", 0)
 
 
 def _cfg(out: Path, **kw) -> CollectConfig:
-    return CollectConfig(suites=(TASK[0],), tasks=(TASK[1],), n_demos=2, workers=1, out=out, **kw)
+    # LIBERO's standard init states: the replay test starts from them (the default is "sampled")
+    return CollectConfig(
+        suites=(TASK[0],), tasks=(TASK[1],), n_demos=2, workers=1, out=out, placements="init-states", **kw
+    )
 
 
 @pytest.fixture(scope="module")
@@ -61,14 +64,14 @@ def test_hdf5_layout_and_round_trip(collected, cached_env):
 
 
 def test_plan_refills_failed_init_states():
-    cfg = CollectConfig(n_demos=3, noise_levels=(0.0,), refill_noise=0.05)
+    cfg = CollectConfig(n_demos=3, noise_levels=(0.0,), refill_noise=0.05, placements="init-states")
     s = lambda ok: {"success": ok}  # noqa: E731
     done = {(0, 0, 0): s(True), (0, 1, 0): s(False)}
     assert [a[:2] for a in _plan_attempts(cfg, "Spatial", 0, done)] == [(2, 0), (3, 0)]  # 2 still missing
     done.update({(0, i, 0): s(i != 1) for i in range(50)})
     plan = _plan_attempts(cfg, "Spatial", 0, done)
     assert plan == []  # 49 successes >= 3
-    cfg = CollectConfig(n_demos=50)
+    cfg = CollectConfig(n_demos=50, placements="init-states")
     plan = _plan_attempts(cfg, "Spatial", 0, done)
     assert plan[0][:3] == (1, 1, 0.05)  # pass 1 retries the failed init state first, with noise
 
@@ -97,6 +100,8 @@ def test_killed_collection_resumes_to_the_same_demos(collected, tmp_path):
         "0.1",
         "--out",
         str(out),
+        "--placements",
+        "init-states",
     ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     shards = out / "shards" / TASK[0]
@@ -124,13 +129,14 @@ def test_collecting_one_task_keeps_the_other_tasks_in_the_suite_file(collected, 
 
     out = tmp_path / "more"
     shutil.copytree(collected / "shards", out / "shards")
-    collect_demos(CollectConfig(suites=(TASK[0],), tasks=(TASK[1] + 1,), n_demos=1, workers=1, out=out))
+    one_more = dict(tasks=(TASK[1] + 1,), n_demos=1, workers=1, out=out, placements="init-states")
+    collect_demos(CollectConfig(suites=(TASK[0],), **one_more))
     with h5py.File(out / f"{TASK[0]}.hdf5", "r") as f:
         tasks = sorted(int(g.attrs["task_id"]) for g in f["data"].values())
     assert tasks == [TASK[1], TASK[1], TASK[1] + 1]
 
 
-def test_sampled_placements_keep_the_standard_init_states_held_out(tmp_path, cached_env):
+def test_sampled_placements_keep_the_standard_init_states_held_out(tmp_path, cached_env, collected):
     """``placements="sampled"``: demos start from fresh seeded LIBERO placements (not one of the 50
     standard init states), reproducibly; the two modes never mix in one output dir."""
     from b2ff_gym.demos import PLACEMENT_SEED_BASE
@@ -149,12 +155,27 @@ def test_sampled_placements_keep_the_standard_init_states_held_out(tmp_path, cac
     with pytest.raises(ValueError, match="placement_seed -1"):
         env.reset(options={"placement_seed": -1})
     one = dict(suites=(TASK[0],), tasks=(TASK[1],), n_demos=1, workers=1, out=tmp_path)
-    collect_demos(CollectConfig(**one, placements="sampled"))
+    collect_demos(CollectConfig(**one))  # the default: sampled
     d = load_demos(tmp_path / f"{TASK[0]}.hdf5")
     (only,) = d.values()
     assert only["attrs"]["placement_seed"] == PLACEMENT_SEED_BASE
+    # no training demo starts from an evaluation init state: its first state is none of the 50 standard ones
+    from b2ff_gym._libero import init_states
+
+    standard = init_states(env.unwrapped.suite.libero_name, TASK[1])
+    start = only["states"][0]
+    assert standard.shape[1] == start.shape[0]
+    # the objects' x, y (their free joints' qpos): objects settle vertically during reset, not sideways.
+    # Standard init states differ from each other by >= 1 cm here, a sampled placement by ~1.6 cm.
+    m = env.unwrapped.raw_env.env.sim.model
+    xy = np.ravel([[1 + m.jnt_qposadr[j], 2 + m.jnt_qposadr[j]] for j in range(m.njnt) if m.jnt_type[j] == 0])
+    gap = lambda x: np.abs(standard[:, xy] - x[xy]).max(axis=1)  # noqa: E731  (state = [time, qpos, qvel])
+    assert len(xy) >= 2 and gap(start).min() > 5e-3  # no standard init state within 5 mm
+    # the check can fail: a demo collected from init state 1 starts there
+    (from_std,) = [d for d in load_demos(collected / f"{TASK[0]}.hdf5").values() if d["attrs"]["init_state_id"] == 1]
+    assert gap(from_std["states"][0]).argmin() == 1 and gap(from_std["states"][0]).min() < 1e-3
     with pytest.raises(ValueError, match="other placement mode"):
-        collect_demos(CollectConfig(**one))
+        collect_demos(CollectConfig(**one, placements="init-states"))
 
 
 def test_sampled_placement_on_a_fixture_and_no_leak_into_standard_episodes(cached_env, tree_equal):

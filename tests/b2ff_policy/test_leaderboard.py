@@ -250,8 +250,10 @@ def test_collect_labels_needs_the_no_fix_and_oracle_rules(tmp_path):
 
     board = LeaderboardConfig(out=tmp_path, eval=EvalConfig(rules=("no-fix", "random")))
     with pytest.raises(ValueError, match="lacks oracle"):
-        collect_labels(LabelsConfig(board=board))
-    assert LabelsConfig().board.split == "train" and LabelsConfig().board.eval.rule_names() == ("no-fix", "oracle")
+        collect_labels(board)
+    made = LabelsConfig(policy="mine", draws=3, out=tmp_path).board()
+    assert made.split == "train" and made.eval.rule_names() == ("no-fix", "oracle") and made.oracle_draws
+    assert (made.policy, made.eval.draws, made.out, made.qualitative) == ("mine", 3, tmp_path, 0)
 
 
 def test_b2ff_is_left_out_with_a_note_without_a_matching_selector_and_an_error_when_asked_for(tmp_path):

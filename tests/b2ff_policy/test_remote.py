@@ -445,3 +445,17 @@ def test_the_leaderboard_runs_an_actions_only_policy_on_no_fix_and_says_so():
     named = dataclasses.replace(cfg, eval=EvalConfig(rules=("no-fix", "b2ff")))
     with pytest.raises(ValueError, match="cannot run b2ff; it can run no-fix"):
         _with_selector(named, lambda s: ActionsOnly(), ["Goal"], ("no-fix", "b2ff"))
+
+
+def test_a_plain_infer_without_a_suite_on_several_suites_names_infer_suite():
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    with _server({"Fake": DeterministicFake(), "Fake2": DeterministicFake()}) as srv:
+        client = WebsocketClientPolicy(srv.uri)
+        with pytest.raises(RuntimeError, match="--infer-suite SUITE"):
+            client.infer({"state": fake_obs(0)["state"], "prompt": "fake"})
+    with _server({"Fake": DeterministicFake(), "Fake2": DeterministicFake()}, infer_suite="Fake2") as srv:
+        out = WebsocketClientPolicy(srv.uri).infer({"state": fake_obs(0)["state"], "prompt": "fake"})
+        pol = DeterministicFake()
+        pol.reset("fake")
+        assert np.array_equal(out["actions"], pol.predict(fake_obs(0))[1])

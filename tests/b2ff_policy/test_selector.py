@@ -308,7 +308,7 @@ def test_a_mismatched_selector_is_a_clear_error_before_any_episode(tmp_path):
     with pytest.raises(ValueError, match="reads 6-d features on Fake; the policy encodes 4"):
         make_rule("b2ff", policy=pol, suite="Fake", selector=other_dim)
     other_policy = _trained(tmp_path / "c", sha="0123456789abcdef")
-    with pytest.raises(ValueError, match="trained on labels of policy version.s. 0123456789abcdef"):
+    with pytest.raises(ValueError, match=r"made for policy \(version 0123456789abcdef\) on Fake, not for this one"):
         run_instance(env, pol, inst, EvalConfig(rules=("no-fix", "b2ff"), selector=str(other_policy)))
 
 

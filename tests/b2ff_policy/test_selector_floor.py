@@ -334,3 +334,54 @@ def test_a_group_thinned_to_its_first_draws_has_their_rates():
     two = g.with_draws(2)
     assert two.draws == 2 and two.rates.tolist() == [0.5, 0.0, 0.5, 0.0, 0.0] and two.no_fix_rate == 0.5
     assert g.with_draws(4) is g and g.with_draws(9) is g
+
+
+# ---------------------------------------------------------------------- --selector, and the recipe's defaults
+
+
+def test_selector_takes_a_dir_a_select_selector_output_or_one_dir_per_rule(tmp_path):
+    import shutil
+
+    from b2ff_policy.selector.rule import selector_path
+
+    sel = _shipped_like(tmp_path, 0.0)
+    out = tmp_path / "select"  # what select-selector writes: one dir per rule
+    for rule in ("b2ff", "b2ff-abstain"):
+        shutil.copytree(sel, out / rule)
+    assert selector_path(None, "b2ff") is None and selector_path((), "b2ff-abstain") is None
+    assert selector_path(str(sel), "b2ff") == sel == selector_path((str(sel),), "b2ff-abstain")
+    assert selector_path(str(out), "b2ff-abstain") == out / "b2ff-abstain"
+    assert selector_path((str(out),), "b2ff") == out / "b2ff"
+    per_rule = (f"b2ff={tmp_path / 'x'}", f"b2ff-abstain={sel}")
+    assert selector_path(per_rule, "b2ff") == tmp_path / "x" and selector_path(per_rule, "b2ff-abstain") == sel
+    assert selector_path((f"b2ff-abstain={sel}",), "b2ff") is None  # a rule not named gets the default
+    with pytest.raises(ValueError, match="'oracle' is not a learned rule"):
+        selector_path((f"oracle={sel}",), "b2ff")
+    with pytest.raises(ValueError, match="one plain dir"):
+        selector_path((str(sel), str(out)), "b2ff")
+
+
+def test_without_selector_the_leaderboard_takes_select_selectors_default_output(tmp_path, monkeypatch):
+    """The recipe chains: select-selector writes runs/selector_select/<rule>, which a policy the shipped
+    selectors were not made for gets by default; a selector of another policy is refused naming both."""
+    import shutil
+
+    from fake_policies import DeterministicFake
+
+    from b2ff_policy.selector.rule import SELECT_OUT, find_selector
+
+    sel = _shipped_like(tmp_path, 0.0)
+    meta = json.loads((sel / "config.json").read_text())
+    meta["lineage"]["policy"] = {"Fake": ["fake_policies:make_fake"]}
+    (sel / "config.json").write_text(json.dumps(meta))
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ValueError, match=r"no selector at runs/selector_select/b2ff"):
+        find_selector(DeterministicFake(), "Fake", None, "b2ff")
+    shutil.copytree(sel, SELECT_OUT / "b2ff")
+    assert find_selector(DeterministicFake(), "Fake", None, "b2ff") == SELECT_OUT / "b2ff"
+
+    class Other(DeterministicFake):
+        pass
+
+    with pytest.raises(ValueError, match=r"made for policy 'fake_policies:make_fake' .* not for this one \('mine,x=1'"):
+        find_selector(Other(), "Fake", SELECT_OUT / "b2ff", "b2ff", label="mine,x=1")
