@@ -210,8 +210,9 @@ def cross_validate(
             "seconds": time.perf_counter() - t0,
         }
         for m in (*MODES, "no-fix"):
-            v = np.asarray([r[m] for r in rows])
-            w = np.asarray([r["n"] for r in rows], float)
+            filled = [r for r in rows if r["n"] > 0]  # a fold without test groups has no mean
+            v = np.asarray([r[m] for r in filled])
+            w = np.asarray([r["n"] for r in filled], float)
             res[m] = {
                 "mean": float(np.average(v, weights=w)),
                 "se": float(v.std(ddof=1) / np.sqrt(len(v))),
@@ -252,6 +253,15 @@ def decide(
     held_keys = {g.key for g in held}
     extra_sel = [g for g in extra if g.key not in held_keys]
     progress(f"{len(groups)} groups ({len(sel)} for selection, {len(held)} held out), {len(extra)} extra")
+    filled = {fold_of(g, folds, seed) for g in sel}
+    if not held or len(filled) < 2:
+        n_keys = len({g.key for g in groups})
+        raise ValueError(
+            f"{len(groups)} recovery contexts from {n_keys} (suite, task, init state) groups leave "
+            f"{len({g.key for g in held})} held out (--holdout {holdout}) and {len(filled)} of {folds} CV folds "
+            "with groups: the choice needs held-out init states and at least 2 filled folds. Collect labels on "
+            "more instances (b2ff collect-labels --n), or lower --folds / raise --holdout"
+        )
     cv = cross_validate(sel, extra_sel, names, folds, seed, progress)
     table = learners()
     decision: dict[str, Any] = {}
@@ -337,7 +347,7 @@ def cv_markdown(summary: dict[str, Any]) -> str:
     cv, dec = summary["cv"], summary["decision"]
     c = summary["config"]
     lines = [
-        "# Selector choice by grouped cross-validation (issue 26)",
+        "# Selector choice by grouped cross-validation",
         "",
         f"{c['folds']}-fold CV grouped by (suite, task, init state) on the train groups left after holding out "
         f"{c['holdout']:.0%} of the init states ({summary['lineage']['groups']}). Expected success = the success "

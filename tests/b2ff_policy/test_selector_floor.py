@@ -385,3 +385,11 @@ def test_without_selector_the_leaderboard_takes_select_selectors_default_output(
 
     with pytest.raises(ValueError, match=r"made for policy 'fake_policies:make_fake' .* not for this one \('mine,x=1'"):
         find_selector(Other(), "Fake", SELECT_OUT / "b2ff", "b2ff", label="mine,x=1")
+
+
+def test_too_few_init_states_for_the_floor_is_a_clear_error():
+    from b2ff_policy.selector.cv import decide
+
+    groups = [_group([0.5, 0.0, 0.0, 0.0, 0.0], 0.5, key=k, seed=k) for k in range(2)]
+    with pytest.raises(ValueError, match=r"from 2 \(suite, task, init state\) groups .* collect-labels --n"):
+        decide(groups, [], ["constant"], folds=5, holdout=0.2, seed=0, progress=lambda s: None)
