@@ -59,13 +59,16 @@ class FineTuneConfig:
 
 @dataclasses.dataclass(frozen=True)
 class SelectorTrainConfig:
-    """Train the learned selector (paper App. D) on ``b2ff collect-labels`` groups of the train split."""
+    """Train the App. C selector (paper App. D) on ``b2ff collect-labels`` groups of the train split. Its stage 1
+    encodes successful *state-based* demos (b2ff collect-demos) with the policy: an image-only VLA skips it
+    (--no-proxy-init) or uses b2ff select-selector."""
 
     labels: tuple[Path, ...] = (Path("runs/labels/train"),)  # collect-labels output dirs (or .hdf5 files)
     policy: str = "reference"  # the policy whose encode features the labels hold (encodes the demos)
     # stage 1's successful trajectories: scripted demos, <dir>/<suite>.hdf5 (b2ff collect-demos)
     demos: tuple[Path, ...] = (Path("runs/demos_sampled"),)
-    proxy_init: bool = True  # stage 1 before 3a (off: the projectors start from random weights)
+    # stage 1 before 3a, on the demos (off: the projectors start from random weights; no demos needed)
+    proxy_init: bool = True
     model: SelectorConfig = SelectorConfig(input_dims=())  # input_dims: filled from the groups' features
     proxy: ProxyConfig = ProxyConfig()
     warm: WarmStartConfig = WarmStartConfig()
