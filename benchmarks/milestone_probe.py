@@ -261,8 +261,14 @@ def main() -> None:
     p.add_argument("--physics", default="exact", choices=("exact", "split"))
     p.add_argument("--out", type=Path, default=Path("runs/probe/reference"))
     p.add_argument("--publish", action="store_true")
+    p.add_argument("--done", action="store_true", help="re-report <out>/probe.jsonl of a finished run, run nothing")
     args = p.parse_args()
     cfg = EvalConfig(physics=args.physics)
+    if args.done:
+        rows = [json.loads(x) for x in (args.out / "probe.jsonl").read_text().splitlines()]
+        head = (args.out / "probe.md").read_text().split("\n\n", 1)[0] + " (re-reported from probe.jsonl)\n\n"
+        show("milestone_probe", head + report(rows, cfg.recovery.window), args.publish)
+        return
     args.out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
     t0 = time.perf_counter()
