@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from b2ff_gym._libero import PHYSICS
 from b2ff_gym.flags import shown_default
-from b2ff_gym.jobs import JobPool, run_jobs, worker_env
+from b2ff_gym.jobs import JobPool, chunk_jobs, run_jobs, worker_env
 from b2ff_gym.suites import get_suite, num_tasks, task_meta
 
 
@@ -287,16 +287,13 @@ def _round_jobs(cfg: CollectConfig, suite: str, tasks: list[int]) -> list[dict[s
     jobs = []
     for t in tasks:
         todo = _plan_attempts(cfg, suite, t, done)
-        # chunks of <= 10 attempts: results land often, every worker has work (a worker keeps its env
-        # while its jobs stay on one task)
-        size = min(10, max(1, -(-len(todo) // max(1, cfg.workers))))
-        for k in range(0, len(todo), size):
+        for attempts in chunk_jobs(todo, cfg.workers, 10):
             jobs.append(
                 {
                     "suite": suite,
                     "task_id": t,
                     "out": str(cfg.out),
-                    "attempts": todo[k : k + size],
+                    "attempts": attempts,
                     "placements": cfg.placements,
                     "physics": cfg.physics,
                 }

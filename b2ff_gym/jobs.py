@@ -17,15 +17,26 @@ import json
 import multiprocessing as mp
 import os
 from collections import Counter
-from collections.abc import Callable, Hashable, Iterator
+from collections.abc import Callable, Hashable, Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from tqdm import tqdm
 
 Row = dict[str, Any]
 Key = Callable[[Row], Hashable]
 BACKENDS = ("process", "ray")
+
+
+T = TypeVar("T")
+
+
+def chunk_jobs(items: Sequence[T], workers: int, cap: int) -> list[list[T]]:
+    """``items`` in consecutive chunks of at most ``cap``, and of ceil(len / workers) when that is smaller, so
+    that every worker gets work and results land often (a worker keeps its env while its chunks stay on one
+    task). ``workers=1``: plain chunks of ``cap``."""
+    size = min(cap, max(1, -(-len(items) // max(1, workers))))
+    return [list(items[k : k + size]) for k in range(0, len(items), size)]
 
 
 def load_done(path: Path, key: Key) -> dict[Hashable, Row]:

@@ -31,7 +31,7 @@ from b2ff_gym.instances import (
     generate_instances,
     instance_path,
 )
-from b2ff_gym.jobs import load_done, run_jobs
+from b2ff_gym.jobs import chunk_jobs, load_done, run_jobs
 from b2ff_gym.suites import SUITES, get_suite, task_meta
 
 MAX_ROUNDS = 8  # replacement candidates per slot before the slot is reported unfilled
@@ -175,7 +175,7 @@ def label_instances(cfg: LabelConfig) -> dict[str, Any]:
                 by_task: dict[int, list[dict[str, Any]]] = {}
                 for c in todo:
                     by_task.setdefault(c["task_id"], []).append(c)
-                jobs = [(suite, v[i : i + 8]) for v in by_task.values() for i in range(0, len(v), 8)]
+                jobs = [(suite, part) for v in by_task.values() for part in chunk_jobs(v, 1, 8)]
                 run_jobs(
                     cfg.cache,
                     _work,

@@ -1,4 +1,15 @@
-"""b2ff_policy: the B2FF method. Talks to b2ff_gym only through the Gymnasium API (obs, info, options).
+"""b2ff_policy: the B2FF method. Episodes talk to the env through the Gymnasium API (obs, info, reset
+options); beside that the package imports b2ff_gym for what the benchmark owns:
+
+    suites, instances   suite names and task metadata; the held-out failure instances
+    env, snapshot       B2FFLiberoEnv for its own runs (harness, leaderboard workers, demos), and the
+                        Snapshotable protocol for shared-prefix branching (snapshot / restore)
+    jobs                the process pool, resumable JSONL rows and job chunking of every long command
+    demos, expert       the demo file layout; the scripted expert as the interventionist of expert takeovers
+    cli, flags          one CLI table (``b2ff``: the benchmark's commands plus the method's) and help helpers
+    _libero             the physics modes (PHYSICS)
+
+b2ff_gym never imports b2ff_policy or torch. The modules here:
 
     protocol    ForesightPolicy (paper Eq. (1)), Milestone, Policy; checker: the conformance checker
     policies    policies by spec (registry, entry points, module:factory), fingerprints
@@ -10,7 +21,8 @@
     harness     paired, shared-prefix evaluation; the oracle's counterfactual labels (App. D.3)
     leaderboard rules x suites report (``b2ff leaderboard``); qualitative, display: videos, filmstrips
 
-torch is imported only by the reference policy, lazily.
+torch is imported inside the functions that need it (the reference policy, the selector): importing the
+package, its CLI or ``b2ff serve`` needs neither torch nor a simulator beyond the policy's own.
 """
 
 from __future__ import annotations

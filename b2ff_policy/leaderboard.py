@@ -46,7 +46,7 @@ import numpy as np
 import tyro
 
 from b2ff_gym.instances import failure_of
-from b2ff_gym.jobs import BACKENDS, load_done, run_jobs, worker_env
+from b2ff_gym.jobs import BACKENDS, chunk_jobs, load_done, run_jobs, worker_env
 from b2ff_policy import provenance
 from b2ff_policy.board import TYPES, report, shas, write_markdown
 from b2ff_policy.draws import SEED_DRAWS, noise_label
@@ -313,10 +313,9 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
                 by_draw = {j: tuple(r for r in rules if (r, j) in todo) for j in sorted({j for _, j in todo})}
                 groups = dict.fromkeys(by_draw.values())
                 items.append([(inst, g, tuple(j for j, h in by_draw.items() if h == g)) for g in groups])
-        per_job = max(1, min(6, -(-len(items) // max(1, cfg.workers))))
         jobs += [
-            _Job(s, cfg.policy, [x for inst in items[k : k + per_job] for x in inst], ecfg, bool(offline))
-            for k in range(0, len(items), per_job)
+            _Job(s, cfg.policy, [x for inst in part for x in inst], ecfg, bool(offline))
+            for part in chunk_jobs(items, cfg.workers, 6)
         ]
     total = len({(j.suite, inst["id"]) for j in jobs for inst, _, _ in j.items})
     prov = _open_provenance(cfg, suites, rules, policy_of, done, will_write=bool(jobs))

@@ -21,7 +21,7 @@ from pathlib import Path
 import tyro
 from _publish import publish  # benchmarks/_publish.py
 
-from b2ff_gym.jobs import load_done, run_jobs
+from b2ff_gym.jobs import chunk_jobs, load_done, run_jobs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,7 +94,7 @@ def main(args: Args) -> None:
             n = min(args.n_init, task_meta(name, t)["n_init_states"])
             todo = [i for i in range(n) if (name, t, i) not in done]
             # chunks of 10 episodes: results land often (resumable) and both workers stay busy
-            jobs += [(name, t, todo[k : k + 10]) for k in range(0, len(todo), 10)]
+            jobs += [(name, t, part) for part in chunk_jobs(todo, 1, 10)]
     total = sum(len(j[2]) for j in jobs)
     run_jobs(args.out, _run_task, jobs, total, workers=args.workers, desc="expert episodes", key=_key, done=done)
     _table(args, done)

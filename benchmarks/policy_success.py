@@ -21,7 +21,7 @@ from pathlib import Path
 import tyro
 from _publish import publish  # benchmarks/_publish.py
 
-from b2ff_gym.jobs import load_done, run_jobs
+from b2ff_gym.jobs import chunk_jobs, load_done, run_jobs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,7 +88,7 @@ def main(args: Args) -> None:
         for t in args.tasks or range(num_tasks(name)):
             n = min(args.n_init, task_meta(name, t)["n_init_states"])
             todo = [i for i in range(n) if (label, name, t, i) not in done]
-            jobs += [(args.policy, name, t, todo[k : k + 10]) for k in range(0, len(todo), 10)]
+            jobs += [(args.policy, name, t, part) for part in chunk_jobs(todo, 1, 10)]
     total = sum(len(j[3]) for j in jobs)
     run_jobs(args.out, _run_task, jobs, total, workers=args.workers, desc="policy episodes", key=_key, done=done)
     lines = ["| suite | task | instruction | success | episodes | mean steps |", "|---|---|---|---|---|---|"]

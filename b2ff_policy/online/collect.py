@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from b2ff_gym._libero import PHYSICS
-from b2ff_gym.jobs import load_done, run_jobs
+from b2ff_gym.jobs import chunk_jobs, load_done, run_jobs
 from b2ff_policy.online.calibration import CalibrationConfig, calibrate_suite, save
 from b2ff_policy.online.metrics import Trajectory
 from b2ff_policy.rollout import EpisodeHooks, as_policy, check_chunk_length, run_episode, start_episode
@@ -137,7 +137,7 @@ def calibrate_trigger(cfg: CalibrateTriggerConfig) -> Path:
         name = get_suite(s).name
         for t in range(num_tasks(name)):
             todo = [r for r in range(cfg.rollouts) if (spec.label(name), name, t, r) not in done]
-            jobs += [(cfg.policy, name, t, todo[k : k + 4], cfg.physics) for k in range(0, len(todo), 4)]
+            jobs += [(cfg.policy, name, t, part, cfg.physics) for part in chunk_jobs(todo, 1, 4)]
     total = sum(len(j[3]) for j in jobs)
     ok = lambda rows: {"ok": sum(r["success"] for r in rows), "failed": sum(not r["success"] for r in rows)}  # noqa: E731
     run_jobs(

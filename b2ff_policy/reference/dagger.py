@@ -29,7 +29,7 @@ import numpy as np
 
 from b2ff_gym.demos import shard_dir, write_h5_atomic
 from b2ff_gym.flags import shown_default
-from b2ff_gym.jobs import run_jobs
+from b2ff_gym.jobs import chunk_jobs, run_jobs
 from b2ff_policy.protocol import NominalPolicy
 from b2ff_policy.rollout import EpisodeHooks, run_episode
 
@@ -225,8 +225,7 @@ def collect_takeovers(cfg: TakeoverConfig) -> Path:
     jobs = []
     for t in tasks:
         todo = [r for r in range(cfg.rollouts) if (t, r) not in done]
-        size = min(5, max(1, -(-len(todo) // max(1, cfg.workers))))
-        for k in range(0, len(todo), size):
+        for rollouts in chunk_jobs(todo, cfg.workers, 5):
             jobs.append(
                 {
                     "cfg": plain,
@@ -234,7 +233,7 @@ def collect_takeovers(cfg: TakeoverConfig) -> Path:
                     "checkpoint_sha": sha,
                     "suite": suite,
                     "task_id": t,
-                    "rollouts": todo[k : k + size],
+                    "rollouts": rollouts,
                 }
             )
     total = sum(len(j["rollouts"]) for j in jobs)

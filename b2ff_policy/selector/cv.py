@@ -31,8 +31,8 @@ import numpy as np
 from b2ff_gym.flags import shown_default
 from b2ff_policy.runs import single_torch_thread
 from b2ff_policy.selector.data import Group, key_fraction, split_by_init_state
-from b2ff_policy.selector.evaluate import AppCScorer
 from b2ff_policy.selector.linear import LinearConfig, LinearSelector, choose, fit_linear
+from b2ff_policy.selector.scorers import AppCScorer
 
 MODES = {"b2ff": False, "b2ff-abstain": True}  # rule -> may it choose no-fix
 

@@ -16,44 +16,7 @@ from typing import Any
 import numpy as np
 
 from b2ff_policy.runs import row_key, single_torch_thread
-
-
-def selector_scores(model: Any, suite: str, group: Any, offsets: tuple[int, ...], abstain: bool = False) -> np.ndarray:
-    """(|C_f|,) scores of one group, as the ``b2ff`` rule computes them online; with ``abstain``
-    (|C_f| + 1,): C_f's, then no-fix's (the model's no-fix token)."""
-    import torch
-
-    from b2ff_policy.selector.data import collate
-
-    n = len(group.candidates)
-    with torch.no_grad():
-        s = model(suite, collate([group], offsets, abstain=abstain))["scores"][0]
-    s = torch.cat([s[:n], s[-1:]]) if abstain else s[:n]
-    return s.numpy().astype(np.float64)
-
-
-class AppCScorer:
-    """The App. C model (``b2ff-selector/1``) as a scorer over C_f + {no-fix}: its logits; no-fix scores
-    -inf unless the model has the no-fix token (``abstain_token``). ``probs``: sigmoid of the logits."""
-
-    def __init__(self, model: Any, offsets: tuple[int, ...]) -> None:
-        self.model, self.offsets = model, offsets
-        self.n_params = sum(p.numel() for p in model.parameters())
-        self.token = bool(getattr(model.cfg, "abstain_token", False))
-
-    @staticmethod
-    def load(path: str | Path) -> AppCScorer:
-        from b2ff_policy.selector.train import load_selector
-
-        model, meta = load_selector(path)
-        return AppCScorer(model, tuple(meta["model"]["offsets"]))
-
-    def scores(self, group: Any) -> np.ndarray:
-        s = selector_scores(self.model, group.suite, group, self.offsets, abstain=self.token)
-        return s if self.token else np.append(s, -np.inf)
-
-    def probs(self, group: Any) -> np.ndarray:
-        return 1.0 / (1.0 + np.exp(-self.scores(group)))
+from b2ff_policy.selector.scorers import load_scorer
 
 
 def offline_rows(
@@ -71,7 +34,6 @@ def _offline_rows(selector: str | Path, run: Path, split: str, rule: str) -> lis
     from b2ff_gym.jobs import load_done
     from b2ff_policy.selector.data import load_groups
     from b2ff_policy.selector.linear import choose
-    from b2ff_policy.selector.rule import load_scorer
 
     if rule not in ("b2ff", "b2ff-abstain"):
         raise ValueError(f"offline scoring is for the b2ff and b2ff-abstain rules, not {rule!r}")

@@ -23,6 +23,7 @@ import numpy as np
 
 from b2ff_policy.protocol import encode_many
 from b2ff_policy.selection import Selection
+from b2ff_policy.selector.scorers import load_scorer
 
 # the shipped selectors of the reference policy (one for the four suites), per rule
 SHIPPED = Path(__file__).resolve().parent.parent / "checkpoints" / "selectors" / "reference"
@@ -130,17 +131,6 @@ def selector_sha(path: str | Path) -> str:
         if (path / name).exists():
             h.update((path / name).read_bytes())
     return h.hexdigest()[:16]
-
-
-def load_scorer(path: str | Path) -> Any:
-    """The selector at ``path`` as a scorer: ``scores(group)`` over C_f, then no-fix (see ``linear.choose``)."""
-    from b2ff_policy.selector.evaluate import AppCScorer
-    from b2ff_policy.selector.linear import FORMAT, LinearSelector
-
-    path = Path(path)
-    if _meta(path).get("format") == FORMAT:
-        return LinearSelector.load(path)
-    return AppCScorer.load(path)
 
 
 class B2FFSelector:

@@ -113,3 +113,14 @@ def test_worker_env_is_kept_across_jobs_and_closed_on_another_key_and_at_the_end
         rows = [r for rs in pool.imap(_env_job, ["a", "a", "b", "b"]) for r in rs]
     assert rows[0]["env"] == rows[1]["env"] != rows[2]["env"] == rows[3]["env"]
     assert len(_MADE) == 2 and all(e.closed for e in _MADE)
+
+
+def test_chunk_jobs_keeps_order_caps_the_size_and_gives_every_worker_work():
+    from b2ff_gym.jobs import chunk_jobs
+
+    items = list(range(23))
+    assert chunk_jobs(items, 1, 8) == [items[0:8], items[8:16], items[16:23]]  # plain chunks of the cap
+    parts = chunk_jobs(items, 2, 10)
+    assert [x for p in parts for x in p] == items and max(map(len, parts)) == 10
+    assert chunk_jobs(list(range(5)), 4, 10) == [[0, 1], [2, 3], [4]]  # ceil(5 / 4) = 2: all workers busy
+    assert chunk_jobs([], 2, 10) == []
