@@ -8,6 +8,7 @@ Never imports torch or b2ff_policy. Paper Sec. 4.1, App. E.
 
 from __future__ import annotations
 
+import logging
 import os
 
 # Headless rendering unless the user chose a backend; set before anything imports mujoco.
@@ -21,7 +22,6 @@ load_triton_first()  # before mujoco loads Mesa's LLVM (see _llvm.py)
 def _quiet_robosuite_macros() -> None:
     """Drop robosuite's three "No private macro file" warnings, printed on every import of robosuite
     (its defaults are what LIBERO runs with); its other log records pass."""
-    import logging
 
     def keep(record: logging.LogRecord) -> bool:
         msg = str(record.msg)

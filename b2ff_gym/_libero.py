@@ -9,6 +9,7 @@ import contextlib
 import functools
 import io
 import os
+import xml.etree.ElementTree as ET
 from typing import Any
 
 import numpy as np
@@ -18,8 +19,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 if os.environ["MUJOCO_GL"] == "egl":
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-# The fast step's modes (b2ff_gym.fast_step): bitwise LIBERO's physics, or one forward per substep
-PHYSICS = ("exact", "split")
 
 # Episode length is enforced by B2FFLiberoEnv in sim steps; robosuite's own horizon is set out of reach.
 _RAW_HORIZON = 1_000_000
@@ -111,7 +110,6 @@ def fixture_xml_poses(robosuite_env: Any) -> list[tuple[int, np.ndarray, np.ndar
     """(body id, pos, quat wxyz) of every fixture's root body as written in the model XML (MuJoCo's
     defaults 0 0 0 / 1 0 0 0 where absent): where a freshly built model has them, before LIBERO's
     reset moves them to their sampled placement."""
-    import xml.etree.ElementTree as ET
 
     root = ET.fromstring(robosuite_env.model.get_xml())
     out = []

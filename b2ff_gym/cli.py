@@ -19,7 +19,8 @@ import tyro
 
 from b2ff_gym.demo import DemoConfig
 from b2ff_gym.demos import CollectConfig, RenderConfig
-from b2ff_gym.recoverability import LabelConfig
+from b2ff_gym.instances import write_instances
+from b2ff_gym.recoverability import LabelConfig, label_instances
 
 
 @dataclass(frozen=True)
@@ -30,14 +31,12 @@ class MakeInstancesConfig:
 
 
 def make_instances(cfg: MakeInstancesConfig) -> None:
-    from b2ff_gym.instances import write_instances
 
     for path in write_instances(cfg.seed):
         print(f"wrote {path}")
 
 
 def label_and_print(cfg: LabelConfig) -> None:
-    from b2ff_gym.recoverability import label_instances
 
     print(json.dumps(label_instances(cfg), indent=1))
 

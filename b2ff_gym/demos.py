@@ -26,12 +26,13 @@ import time
 from pathlib import Path
 from typing import Annotated, Any
 
+import h5py
 import numpy as np
 from tqdm import tqdm
 
-from b2ff_gym._libero import PHYSICS
 from b2ff_gym.flags import shown_default
 from b2ff_gym.jobs import JobPool, chunk_jobs, run_jobs, worker_env
+from b2ff_gym.physics import PHYSICS
 from b2ff_gym.suites import get_suite, num_tasks, task_meta
 
 
@@ -152,7 +153,6 @@ def write_demos(path: Path, demos: list[tuple[str, dict[str, Any], dict[str, Any
 
 
 def write_h5_atomic(path: Path, fill: Any) -> None:
-    import h5py
 
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
     with h5py.File(tmp, "w") as f:
@@ -329,7 +329,6 @@ def build_suite_file(cfg: CollectConfig, suite: str, tasks: list[int]) -> Path:
     """Merge the suite's successful shards (at most ``n_demos`` per task of ``tasks``) into
     ``<out>/<suite>.hdf5``. Other tasks with shards in the directory stay in the file with all their demos:
     recollecting one task into a full directory updates that task and keeps the others."""
-    import h5py
 
     done = _done_shards(cfg.out, suite)
     d = shard_dir(cfg.out, suite)
@@ -376,7 +375,6 @@ def build_suite_file(cfg: CollectConfig, suite: str, tasks: list[int]) -> Path:
 # ---------------------------------------------------------------------- loading / rendering
 def load_demos(path: str | Path) -> dict[str, dict[str, Any]]:
     """All demos of a suite file as ``{key: {"attrs": ..., dataset name: array}}`` (small files only)."""
-    import h5py
 
     res: dict[str, dict[str, Any]] = {}
     with h5py.File(path, "r") as f:
@@ -391,7 +389,6 @@ def load_demos(path: str | Path) -> dict[str, dict[str, Any]]:
 
 def render_demos(cfg: RenderConfig) -> list[Path]:
     """Replay each demo's states (kinematics only: ``mj_forward``) and render the chosen cameras."""
-    import h5py
 
     from b2ff_gym.env import B2FFLiberoEnv
     from b2ff_gym.render import render_camera

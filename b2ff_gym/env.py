@@ -13,9 +13,9 @@ import numpy as np
 from gymnasium import spaces
 
 from b2ff_gym import _libero, inject, render, snapshot
-from b2ff_gym._libero import PHYSICS
 from b2ff_gym.failures import FAILURE_TYPES
 from b2ff_gym.options import parse_reset_options
+from b2ff_gym.physics import PHYSICS
 from b2ff_gym.suites import (
     NUM_SETTLE_STEPS,
     POSE_DIM,

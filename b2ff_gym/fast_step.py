@@ -66,8 +66,8 @@ from robosuite.controllers.osc import OperationalSpaceController
 from robosuite.models.grippers.panda_gripper import PandaGripper
 from robosuite.utils.control_utils import nullspace_torques, opspace_matrices, orientation_error
 
-from b2ff_gym._libero import PHYSICS
 from b2ff_gym.osc import osc_hold
+from b2ff_gym.physics import PHYSICS
 
 SPLIT_CONTROLLERS = ("compiled", "robosuite")
 # LIBERO's BDDLBaseDomain._pre_action only calls robosuite's RobotEnv._pre_action (robot.control per robot)

@@ -21,7 +21,7 @@ from typing import Annotated, Any
 
 import numpy as np
 
-from b2ff_gym.failures import parse_failure
+from b2ff_gym.failures import OBJECT_TYPES, parse_failure
 from b2ff_gym.flags import shown_default
 from b2ff_gym.instances import (
     INSTANCE_DIR,
@@ -32,7 +32,7 @@ from b2ff_gym.instances import (
     instance_path,
 )
 from b2ff_gym.jobs import chunk_jobs, load_done, run_jobs
-from b2ff_gym.suites import SUITES, get_suite, task_meta
+from b2ff_gym.suites import SUITES, get_suite, num_tasks, task_meta
 
 MAX_ROUNDS = 8  # replacement candidates per slot before the slot is reported unfilled
 
@@ -67,9 +67,7 @@ def candidate(base: dict[str, Any], k: int, r: int, seed: int = INSTANCE_SEED) -
     suite_idx = list(SUITES).index(spec.name)
     rng = np.random.default_rng([seed, suite_idx, list(SPLITS).index(base["split"]), k, r])
     ftype, fbin = base["failure"]["type"], base["failure"]["bin"]
-    from b2ff_gym.failures import OBJECT_TYPES
     from b2ff_gym.inject import goal_objects
-    from b2ff_gym.suites import num_tasks
 
     tasks = [
         t for t in range(num_tasks(spec.name)) if ftype not in OBJECT_TYPES or goal_objects(task_meta(spec.name, t))
@@ -205,7 +203,6 @@ def label_instances(cfg: LabelConfig) -> dict[str, Any]:
             kept_tasks = {c["task_id"] for c in chosen if c is not None} | {
                 base[k]["task_id"] for k in range(len(base)) if chosen[k] is None
             }
-            from b2ff_gym.suites import num_tasks
 
             stats[f"{suite}/{split}"] = {
                 "tasks_missing": sorted(set(range(num_tasks(suite))) - kept_tasks),

@@ -14,6 +14,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from b2ff_gym._libero import make_raw_env, task_info
+
 DATA_DIR = Path(__file__).parent / "data"
 META_FILE = DATA_DIR / "suite_meta.json"
 
@@ -82,7 +86,6 @@ def unpad_object_state(obj: Any, n_objects: int, n_joints: int, n_slots: int, n_
     """A task's exact ``object_state`` (7 * n_objects + n_joints,) from either that or the suite-padded
     layout an env made without ``task_id`` returns (n_slots object slots, then n_joint_slots joints,
     empty ones zero). Raises ValueError for any other size."""
-    import numpy as np
 
     obj = np.asarray(obj)
     exact, padded = 7 * n_objects + n_joints, 7 * n_slots + n_joint_slots
@@ -95,7 +98,6 @@ def unpad_object_state(obj: Any, n_objects: int, n_joints: int, n_slots: int, n_
 
 def build_meta() -> dict[str, list[dict[str, Any]]]:
     """Read every task's metadata from LIBERO (builds each model once: ~3 s a task)."""
-    from b2ff_gym._libero import make_raw_env, task_info
 
     out: dict[str, list[dict[str, Any]]] = {}
     for spec in SUITES.values():

@@ -17,6 +17,7 @@ here.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 import math
@@ -452,7 +453,6 @@ def _p(x: float | None) -> str:
 
 
 def _write_csv(out: Path, sm: dict[str, Any]) -> None:
-    import csv
 
     with open(out / "leaderboard.csv", "w", newline="") as f:
         w = csv.writer(f)

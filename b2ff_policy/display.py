@@ -11,15 +11,18 @@ nominal policy actually reached at the same chunk indices. Display only: nothing
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from b2ff_gym.suites import get_suite
 from b2ff_policy.bank import BankConfig, FamiliarFutureBank
-from b2ff_policy.protocol import ForesightPolicy, Milestone, Observation, RendersMilestones
-from b2ff_policy.rollout import EpisodeHooks
+from b2ff_policy.policies import make_policy
+from b2ff_policy.protocol import ForesightPolicy, Milestone, NominalPolicy, Observation, RendersMilestones
+from b2ff_policy.rollout import EpisodeHooks, run_episode, start_episode
 
 CAMERA = "agentview_image"
 
@@ -142,14 +145,9 @@ class _Frames(EpisodeHooks):
 
 
 def show_bank(cfg: ShowBankConfig) -> Path:
-    import os
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     from b2ff_gym.env import B2FFLiberoEnv
-    from b2ff_gym.suites import get_suite
-    from b2ff_policy.policies import make_policy
-    from b2ff_policy.protocol import NominalPolicy
-    from b2ff_policy.rollout import run_episode, start_episode
 
     name = get_suite(cfg.suite).name
     policy = make_policy(cfg.policy, name)

@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import b2ff_gym
 from b2ff_gym import npz_tree
 from b2ff_gym.snapshot import SimSnapshot
 from b2ff_policy.bank import FamiliarFutureBank
@@ -68,7 +69,6 @@ class Entry:
 
 
 def _sim_source_hash() -> str:
-    import b2ff_gym
 
     root = Path(b2ff_gym.__file__).parent
     h = hashlib.sha256()

@@ -29,9 +29,9 @@ from typing import Annotated, Any
 
 import numpy as np
 
-from b2ff_gym._libero import PHYSICS
 from b2ff_gym.flags import shown_default
 from b2ff_gym.instances import failure_of
+from b2ff_gym.physics import PHYSICS
 from b2ff_gym.snapshot import find_snapshotable
 from b2ff_policy.draws import DRAW_FROM, ActionNoise, draw_seed
 from b2ff_policy.entry_cache import Entry, EntryCache, apply_wrapper_state, cacheable, wrapper_state
@@ -45,7 +45,7 @@ from b2ff_policy.protocol import (
 )
 from b2ff_policy.recovery import RecoveryConfig, RecoveryWrapper, check_actions_only
 from b2ff_policy.rollout import Episode, EpisodeHooks, check_chunk_length, run_episode, start_episode
-from b2ff_policy.rules import NoFix, SelectionRule, make_rule, rule_options
+from b2ff_policy.rules import RULES, NoFix, SelectionRule, make_rule, rule_options
 from b2ff_policy.selector.rule import selector_path
 from b2ff_policy.triggers import ReportsValues, Trigger, make_trigger, trigger_options
 
@@ -97,7 +97,6 @@ class EvalConfig:
         return "exact" if self.physics_from == "trigger" else self.physics
 
     def rule_names(self) -> tuple[str, ...]:
-        from b2ff_policy.rules import RULES
 
         return tuple(self.rules) or tuple(RULES)
 

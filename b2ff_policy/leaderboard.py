@@ -45,16 +45,27 @@ from typing import Annotated, Any
 import numpy as np
 import tyro
 
-from b2ff_gym.instances import failure_of
+from b2ff_gym.instances import failure_of, load_instances
 from b2ff_gym.jobs import BACKENDS, chunk_jobs, load_done, run_jobs, worker_env
-from b2ff_policy import provenance
+from b2ff_gym.suites import SUITES, get_suite
+from b2ff_policy import oracle_data, provenance
 from b2ff_policy.board import TYPES, report, shas, write_markdown
 from b2ff_policy.draws import SEED_DRAWS, noise_label
-from b2ff_policy.harness import EvalConfig
-from b2ff_policy.policies import PolicySpec, make_policy, resolve_factory
+from b2ff_policy.harness import EvalConfig, branching_mode, run_instance
+from b2ff_policy.online.calibration import SHIPPED, calibration_sha
+from b2ff_policy.policies import PolicySpec, fingerprint, make_policy, resolve_factory
+from b2ff_policy.protocol import TransportError, capabilities, env_kwargs, is_foresight
+from b2ff_policy.qualitative import write_qualitative
+from b2ff_policy.recovery import check_actions_only, needs_foresight
+from b2ff_policy.reference.policy import CHECKPOINTS
 from b2ff_policy.rules import is_deployable
 from b2ff_policy.runs import machine, one_torch_thread, row_key
-from b2ff_policy.selector.rule import LEARNED  # the rules that need a selector made for the policy
+from b2ff_policy.selector.rule import (
+    LEARNED,  # the rules that need a selector made for the policy
+    find_selector,
+    selector_path,
+    selector_sha,
+)
 from b2ff_policy.trace import TRACE_FILE, write_trace
 from b2ff_policy.triggers import CONTROLLED, parse_rule_label, rule_label
 
@@ -174,9 +185,6 @@ def _worker(job: _Job) -> list[dict]:
     """One policy per job; the env is the worker's, kept across its jobs with its last task models
     (``jobs.worker_env``, ``TASK_CACHE``); instances of one task in a row."""
     from b2ff_gym.env import B2FFLiberoEnv
-    from b2ff_policy.harness import branching_mode, run_instance
-    from b2ff_policy.policies import fingerprint
-    from b2ff_policy.protocol import TransportError, capabilities, env_kwargs
 
     one_torch_thread()
     where = machine()
@@ -249,9 +257,6 @@ def _oracle_path(cfg: LeaderboardConfig, suite: str) -> Path:
 # ---------------------------------------------------------------------- main
 def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     """Run (resumably) and write the report; returns the JSON summary."""
-    from b2ff_gym.instances import load_instances
-    from b2ff_gym.suites import get_suite
-    from b2ff_policy import oracle_data
 
     cfg.validate()
     rules = cfg.eval.rule_names()
@@ -416,8 +421,6 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     done = finished(done)
     summary = report(cfg, suites, labels, insts, rules, done, wall_seconds=wall, ran_instances=total, notes=notes)
     if cfg.qualitative > 0:
-        from b2ff_policy.qualitative import write_qualitative
-
         shown = tuple(r for r in rules if parse_rule_label(r)[1] == CONTROLLED)  # filmstrips: controlled rows
         summary["qualitative"] = write_qualitative(cfg, suites, labels, insts, shown, done, summary)
         (cfg.out / "leaderboard.json").write_text(json.dumps(summary, indent=1, default=str) + "\n")
@@ -428,7 +431,6 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
 
 def _selector_of(cfg: LeaderboardConfig, policy: Any, suite: str, rule: str) -> Path:
     """The selector dir that learned ``rule`` uses on ``suite`` (``--selector``, else the defaults)."""
-    from b2ff_policy.selector.rule import find_selector, selector_path
 
     label = PolicySpec.parse(cfg.policy).label(suite)
     return find_selector(policy, suite, selector_path(cfg.eval.selector, rule), rule, label)
@@ -440,8 +442,6 @@ def _with_selector(
     """The ``b2ff`` rules need a selector trained for this policy on every suite: checked here, before any
     episode. Asked for by name, a missing one is an error; in the default rule set it is left out with a
     note (a third-party policy still gets its board)."""
-    from b2ff_policy.protocol import is_foresight
-    from b2ff_policy.recovery import check_actions_only, needs_foresight
 
     notes: list[str] = []
     if not is_foresight(policy_of(suites[0])):  # actions-only: no bank, so no-fix (and what needs no foresight)
@@ -473,8 +473,6 @@ def _with_selector(
 
 def default_suites(spec: PolicySpec) -> list[str]:
     """The reference policy on its shipped checkpoints: the suites that have one; any other policy: all."""
-    from b2ff_gym.suites import SUITES
-    from b2ff_policy.reference.policy import CHECKPOINTS
 
     if spec.target == "reference" and "checkpoint" not in dict(spec.kwargs):
         return [s for s in SUITES if (CHECKPOINTS / s / "config.json").exists()]
@@ -495,8 +493,6 @@ def _open_provenance(
     A session that writes no rows (a finished board reported again) is neither checked nor recorded,
     except that a directory without the file gets one. A suite's policy is made here (to fingerprint it)
     only where an earlier session of the same spec recorded one; the rest come from the rows."""
-    from b2ff_policy.policies import fingerprint
-    from b2ff_policy.selector.rule import selector_sha
 
     old = provenance.read(cfg.out)
     if old is not None and not will_write:
@@ -543,7 +539,6 @@ def _check_fingerprint(
 ) -> None:
     """Refuse to resume into rows of another version of the policy (its code or weights changed since),
     or rows without a fingerprint. Only when rows exist is the policy made here, to fingerprint it."""
-    from b2ff_policy.policies import fingerprint
 
     rows = [r for k, r in done.items() if k[0] == label and k[1] in ids]
     if not rows:
@@ -564,7 +559,6 @@ def _check_selectors(
     done: dict, rules: tuple[str, ...], policy_of: Callable[[str], Any], cfg: LeaderboardConfig, suites: list[str]
 ) -> None:
     """Refuse to resume into rows of a learned rule that another selector chose (its ``selector_sha``)."""
-    from b2ff_policy.selector.rule import selector_sha
 
     plain = {parse_rule_label(r)[0] for r in rules}
     for rule in LEARNED:
@@ -586,7 +580,6 @@ def _check_trigger(done: dict, cfg: LeaderboardConfig) -> None:
     have = {r.get("trigger_sha") for k, r in done.items() if parse_rule_label(k[2])[1] == trig} - {None}
     if not have:
         return
-    from b2ff_policy.online.calibration import SHIPPED, calibration_sha
 
     now = calibration_sha(cfg.eval.trigger_calibration or SHIPPED)
     if have - {now}:

@@ -21,6 +21,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 
 FORMAT = "b2ff-oracle-dataset/2"
@@ -48,7 +49,6 @@ def write_sample(
     draw: int | None = None,
 ) -> None:
     """Add (or replace) one sample (gzip-compressed arrays). Single writer: the leaderboard's main process."""
-    import h5py
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -73,7 +73,6 @@ def write_sample(
 
 def has_sample(path: str | Path, instance: str, seed: int, *, draw: int | None = None, draws: int = 1) -> bool:
     """Whether the sample exists and holds at least ``draws`` draws (a K = 1 sample lacks draws 1..)."""
-    import h5py
 
     path = Path(path)
     if not path.exists():
@@ -89,7 +88,6 @@ def has_sample(path: str | Path, instance: str, seed: int, *, draw: int | None =
 
 def load_oracle_dataset(path: str | Path) -> list[dict[str, Any]]:
     """Every sample: its arrays by name (``obs/state``, ``history/state``, ``labels``, ...) and ``attrs``."""
-    import h5py
 
     path = Path(path)
     if not path.exists():

@@ -34,6 +34,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from b2ff_gym.suites import get_suite
+from b2ff_policy.checker import missing_members
 from b2ff_policy.protocol import ActionPolicy, Fingerprinted, ForesightPolicy
 from b2ff_policy.registry import unknown_name_error
 
@@ -129,7 +131,6 @@ def make_policy(spec: str | PolicySpec = DEFAULT_POLICY, suite: str = "Goal", **
     """The policy of ``spec`` for ``suite`` (``make_policy("reference", "Goal", checkpoint=...)``);
     ``kwargs`` add to (and override) the spec's keywords. A factory may return an actions-only policy
     (``protocol.ActionPolicy``) that says so with ``actions_only = True``: it runs ``no-fix`` only."""
-    from b2ff_gym.suites import get_suite
 
     spec = spec if isinstance(spec, PolicySpec) else PolicySpec.parse(spec)
     suite = get_suite(suite).name
@@ -145,8 +146,6 @@ def make_policy(spec: str | PolicySpec = DEFAULT_POLICY, suite: str = "Goal", **
     if getattr(policy, "actions_only", False) and isinstance(policy, ActionPolicy):
         return policy  # type: ignore[return-value]
     if not isinstance(policy, ForesightPolicy):
-        from b2ff_policy.checker import missing_members
-
         raise TypeError(
             f"policy {spec.target!r} returned a {type(policy).__name__}, which lacks ForesightPolicy members: "
             + ", ".join(missing_members(policy))

@@ -25,6 +25,7 @@ foresight policy's nominal mode (``NominalPolicy``) and ``RecoveryWrapper`` both
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -332,7 +333,6 @@ def check_observations(policy: Any, env: Any) -> None:
 
 def accepts_task(policy: Any) -> bool:
     """Whether ``policy.reset`` takes the ``task`` keyword (policies written before it do not)."""
-    import inspect
 
     try:
         params = inspect.signature(getattr(policy, "reset", None)).parameters

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from b2ff_gym.instances import instance_path
 from b2ff_policy.runs import machine
 
 PROVENANCE_SCHEMA = "b2ff-provenance/1"
@@ -88,7 +89,6 @@ def git_commit() -> dict[str, Any] | None:
 def instance_hashes(suites: list[str], split: str) -> dict[str, str]:
     """SHA-256 of each committed instance file (``b2ff_gym/data/instances``) of ``suites`` on ``split``:
     row ids name instances, so regenerated files under the same ids are other instances."""
-    from b2ff_gym.instances import instance_path
 
     out = {}
     for s in suites:

@@ -14,12 +14,18 @@ from typing import Any
 
 import numpy as np
 
+from b2ff_gym.instances import failure_of
+from b2ff_policy.bank import FamiliarFutureBank
+from b2ff_policy.display import bank_filmstrip
 from b2ff_policy.harness import instance_options, reset_episode
-from b2ff_policy.protocol import Observation
+from b2ff_policy.policies import make_policy
+from b2ff_policy.protocol import Observation, env_kwargs
+from b2ff_policy.recovery import RecoveryWrapper
 from b2ff_policy.rollout import EpisodeHooks, check_chunk_length, run_episode, start_episode
-from b2ff_policy.rules import is_deployable
+from b2ff_policy.rules import is_deployable, make_rule, rule_options
 from b2ff_policy.runs import single_torch_thread
 from b2ff_policy.selector.rule import selector_path
+from b2ff_policy.triggers import CONTROLLED, make_trigger
 
 BAR = {"joint": (40, 170, 60), "action-only": (240, 140, 20)}
 
@@ -88,8 +94,6 @@ def _filmstrip(env, policy, inst, cfg, done, label, summary, rules, ep, shown_ru
     """The bank imagined from o_0 (rebuilt: it depends on o_0 only), C_f framed (green: the oracle's
     successful candidates, blue: failing ones), the best bank rule's choice boxed red; below, the frames
     the video's rule reached at each decision point."""
-    from b2ff_policy.bank import FamiliarFutureBank
-    from b2ff_policy.display import bank_filmstrip
 
     obs0, _ = start_episode(env, policy, instance_options(inst), seed=cfg.eval.seed)
     bank = FamiliarFutureBank.build(policy, obs0, cfg.eval.recovery.bank.size)
@@ -142,12 +146,6 @@ def write_qualitative(
     import imageio.v2 as imageio
 
     from b2ff_gym.env import B2FFLiberoEnv
-    from b2ff_gym.instances import failure_of
-    from b2ff_policy.policies import make_policy
-    from b2ff_policy.protocol import env_kwargs
-    from b2ff_policy.recovery import RecoveryWrapper
-    from b2ff_policy.rules import make_rule, rule_options
-    from b2ff_policy.triggers import CONTROLLED, make_trigger
 
     qdir = cfg.out / "qualitative"
     qdir.mkdir(parents=True, exist_ok=True)

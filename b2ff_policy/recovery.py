@@ -33,7 +33,7 @@ from b2ff_policy.protocol import (
     is_foresight,
     reset_policy,
 )
-from b2ff_policy.rules import RecoveryContext, Selection, SelectionRule
+from b2ff_policy.rules import RULES, RecoveryContext, Selection, SelectionRule, make_rule
 from b2ff_policy.triggers import Forks, ObservesExecution, Trigger
 
 RELEASES = ("window", "reached")  # RecoveryConfig.release
@@ -293,15 +293,12 @@ def needs_foresight(rule: Any) -> bool:
     """Whether a rule (object or registered name) needs the foresight protocol (a bank, ``act``, ``encode``);
     undeclared: it does. ``no-fix`` does not: any actions-only policy runs it."""
     if isinstance(rule, str):
-        from b2ff_policy.rules import make_rule
-
         rule = make_rule(rule)
     return bool(getattr(rule, "needs_foresight", True))
 
 
 def check_actions_only(policy: Any, rules: list[str]) -> None:
     """One clear error when an actions-only ``policy`` is asked for rules that need a bank."""
-    from b2ff_policy.rules import RULES
 
     bad = [r for r in rules if needs_foresight(r)]
     if bad:

@@ -8,6 +8,7 @@ creates them; nothing reaches them through globals or guessed paths.
 from __future__ import annotations
 
 import difflib
+import inspect
 from collections.abc import Iterable
 from typing import Any, Protocol, runtime_checkable
 
@@ -44,7 +45,6 @@ def create(kind: str, table: dict[str, Any], name: str, **kwargs: Any) -> Any:
 def factory_options(table: dict[str, Any], name: str, **available: Any) -> dict[str, Any]:
     """The run options that ``table[name]``'s factory takes, among ``available`` (None values left out):
     the harness passes each rule or trigger only what it declares."""
-    import inspect
 
     params = inspect.signature(table[name]).parameters if name in table else {}
     return {k: v for k, v in available.items() if k in params and v is not None}

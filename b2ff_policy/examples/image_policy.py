@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from b2ff_policy.policies import source_hash
 from b2ff_policy.protocol import ActionChunk, Milestone, TaskInfo
 
 CAMERA = "agentview_image"
@@ -128,7 +129,6 @@ class ImageForesightAdapter:
         return self._milestone(self.model.tokens_of(noisy), noisy, index=None)
 
     def fingerprint(self) -> dict[str, Any]:
-        from b2ff_policy.policies import source_hash
 
         m = self.model
         weights = np.concatenate([m.w_enc.ravel(), m.w_act.ravel(), m.drift])

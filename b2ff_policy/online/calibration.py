@@ -17,12 +17,15 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from safetensors.numpy import load_file, save_file
 
 from b2ff_policy.online.metrics import METRICS, Params, Trajectory, enabled_metrics, make_metric
+from b2ff_policy.reference.policy import checkpoint_fingerprint
 
 FORMAT = "b2ff-trigger/1"
 # the shipped calibration of the reference policy (the four suites)
@@ -109,7 +112,6 @@ def calibrate_suite(
 
 def save(cals: list[SuiteCalibration], out: str | Path, config: CalibrationConfig, extra: dict | None = None) -> Path:
     """Write (or update: other suites already there are kept) a calibration dir."""
-    from safetensors.numpy import load_file, save_file
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -170,7 +172,6 @@ def rethreshold(src: str | Path, out: str | Path, settings: dict[str, tuple[floa
     """A copy of calibration ``src`` at ``out`` whose suites in ``settings`` (suite -> (quantile, margin))
     get thresholds from their stored out-of-fold maxima; the models are unchanged. ``why`` (how the
     setting was chosen) goes into the lineage."""
-    import shutil
 
     src, out = Path(src), Path(out)
     meta = json.loads((src / "config.json").read_text())
@@ -190,14 +191,12 @@ def rethreshold(src: str | Path, out: str | Path, settings: dict[str, tuple[floa
 
 def calibration_sha(path: str | Path) -> str:
     """16 hex digits over a calibration dir's config.json and weights (the checkpoints' own fingerprint)."""
-    from b2ff_policy.reference.policy import checkpoint_fingerprint
 
     return checkpoint_fingerprint(path)
 
 
 def load(path: str | Path, suite: str) -> SuiteCalibration:
     """One suite's calibration from a dir written by ``save``; a clear error if it has none."""
-    from safetensors.numpy import load_file
 
     path = Path(path)
     if not (path / "config.json").exists():

@@ -18,11 +18,15 @@ from typing import Any
 
 import numpy as np
 
-from b2ff_gym._libero import PHYSICS
 from b2ff_gym.jobs import chunk_jobs, load_done, run_jobs
+from b2ff_gym.physics import PHYSICS
+from b2ff_gym.suites import get_suite, num_tasks
 from b2ff_policy.online.calibration import CalibrationConfig, calibrate_suite, save
 from b2ff_policy.online.metrics import Trajectory
+from b2ff_policy.policies import PolicySpec, fingerprint, make_policy, resolve_factory
+from b2ff_policy.protocol import env_kwargs
 from b2ff_policy.rollout import EpisodeHooks, as_policy, check_chunk_length, run_episode, start_episode
+from b2ff_policy.runs import one_torch_thread
 
 CALIBRATION_SEED_BASE = 300_000  # rollout r of every task: sampled placement seed CALIBRATION_SEED_BASE + r
 
@@ -65,9 +69,6 @@ def rollout_options(task: int, r: int) -> dict[str, Any]:
 
 def _run_task(job: tuple[str, str, int, list[int], str]) -> list[dict[str, Any]]:
     from b2ff_gym.env import B2FFLiberoEnv
-    from b2ff_policy.policies import PolicySpec, fingerprint, make_policy
-    from b2ff_policy.protocol import env_kwargs
-    from b2ff_policy.runs import one_torch_thread
 
     one_torch_thread()
     spec, suite, task, rs, physics = job
@@ -116,8 +117,6 @@ def trajectories(rows: list[dict[str, Any]]) -> list[Trajectory]:
 
 
 def calibrate_trigger(cfg: CalibrateTriggerConfig) -> Path:
-    from b2ff_gym.suites import get_suite, num_tasks
-    from b2ff_policy.policies import PolicySpec, fingerprint, make_policy, resolve_factory
 
     cfg.calibration.validate()
     if cfg.rollouts < cfg.calibration.folds:

@@ -19,6 +19,8 @@ import numpy as np
 
 from b2ff_policy.online.calibration import SHIPPED, SuiteCalibration, calibration_sha, load
 from b2ff_policy.online.metrics import METRICS, Trajectory, make_metric
+from b2ff_policy.policies import fingerprint
+from b2ff_policy.protocol import capabilities
 
 
 class OnlineTrigger:
@@ -38,8 +40,6 @@ class OnlineTrigger:
         self.reset()
 
     def bind(self, *, policy: Any, suite: str | None) -> None:
-        from b2ff_policy.policies import fingerprint
-        from b2ff_policy.protocol import capabilities
 
         if suite is None:
             raise ValueError("the online trigger needs the suite its calibration serves")

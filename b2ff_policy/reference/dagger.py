@@ -25,12 +25,16 @@ import time
 from pathlib import Path
 from typing import Annotated, Any
 
+import h5py
 import numpy as np
 
-from b2ff_gym.demos import shard_dir, write_h5_atomic
+from b2ff_gym.demos import record_expert, shard_dir, write_demos, write_h5_atomic
 from b2ff_gym.flags import shown_default
 from b2ff_gym.jobs import chunk_jobs, run_jobs
+from b2ff_gym.suites import get_suite, num_tasks, task_meta
 from b2ff_policy.protocol import NominalPolicy
+from b2ff_policy.reference.policy import ReferencePolicy, checkpoint_fingerprint, shipped_checkpoint
+from b2ff_policy.reference.train import TrainConfig, train_policy
 from b2ff_policy.rollout import EpisodeHooks, run_episode
 
 TAKEOVER_SEED_BASE = 200_000  # rollout r starts from sampled placement seed TAKEOVER_SEED_BASE + r
@@ -83,7 +87,6 @@ def run_takeovers(
     env: Any, policy: Any, task_id: int, rollout: int, cfg: TakeoverConfig
 ) -> tuple[dict[str, Any], list[tuple[str, dict[str, Any], dict[str, Any]]]]:
     """One policy rollout and its expert takeovers: (summary, [(demo key, arrays, attrs), ...])."""
-    from b2ff_gym.demos import record_expert
     from b2ff_gym.expert import ScriptedExpert
 
     env_u = env.unwrapped
@@ -156,9 +159,7 @@ def _done(out: Path, suite: str) -> dict[tuple[int, int], dict[str, Any]]:
 def _job(job: dict[str, Any]) -> list[dict[str, Any]]:
     import torch
 
-    from b2ff_gym.demos import write_demos
     from b2ff_gym.env import B2FFLiberoEnv
-    from b2ff_policy.reference.policy import ReferencePolicy
 
     torch.set_num_threads(1)
     cfg = TakeoverConfig(**{**job["cfg"], "out": Path(job["cfg"]["out"])})
@@ -194,8 +195,6 @@ def _counts(summaries: list[dict[str, Any]]) -> dict[str, int]:
 
 def collect_takeovers(cfg: TakeoverConfig) -> Path:
     """Collect (resumably, in parallel) and build ``<out>/<suite>.hdf5``; returns its path."""
-    from b2ff_gym.suites import get_suite, num_tasks, task_meta
-    from b2ff_policy.reference.policy import checkpoint_fingerprint, shipped_checkpoint
 
     suite = get_suite(cfg.suite).name
     ckpt = str(cfg.checkpoint or shipped_checkpoint(suite))
@@ -246,9 +245,6 @@ def collect_takeovers(cfg: TakeoverConfig) -> Path:
 
 def build_takeover_file(cfg: TakeoverConfig, suite: str, tasks: list[int], ckpt: str, sha: str = "") -> Path:
     """Merge the rollouts' demo shards of ``tasks`` into ``<out>/<suite>.hdf5`` (collect-demos' layout)."""
-    import h5py
-
-    from b2ff_gym.suites import get_suite
 
     done = _done(cfg.out, suite)
     d = shard_dir(cfg.out, suite)
@@ -337,7 +333,6 @@ def _per_round(values: tuple[Any, ...], k: int) -> Any:
 
 def _takeover_counts(path: Path) -> tuple[int, int]:
     """(takeover demos, failed policy rollouts) of a built takeover file."""
-    import h5py
 
     with h5py.File(path, "r") as f:
         per_task = json.loads(f["data"].attrs["per_task"])
@@ -346,8 +341,6 @@ def _takeover_counts(path: Path) -> tuple[int, int]:
 
 def run_dagger(cfg: DaggerConfig) -> Path:
     """Run (or resume) every round; returns the last round's checkpoint dir."""
-    from b2ff_gym.suites import get_suite
-    from b2ff_policy.reference.train import TrainConfig, train_policy
 
     suite = get_suite(cfg.suite).name
     if cfg.rounds < 0:

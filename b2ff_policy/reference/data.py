@@ -15,6 +15,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 from numpy.typing import NDArray
 
@@ -86,7 +87,6 @@ class DemoArrays:
 
 def load_suite_demos(path: Path, spec: FeatureSpec, task_counts: dict[int, tuple[int, int]]) -> DemoArrays:
     """Features and labels of every demo in ``path``; ``task_counts[task] = (n_objects, n_joints)``."""
-    import h5py
 
     if not path.exists():
         raise FileNotFoundError(

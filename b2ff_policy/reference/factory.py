@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from b2ff_policy.protocol import ForesightPolicy
+from b2ff_policy.reference.lookahead import LookaheadPolicy
 from b2ff_policy.reference.policy import ReferencePolicy, shipped_checkpoint
 
 
@@ -24,6 +25,5 @@ def make_reference(suite: str, checkpoint: str | Path | None = None, lookahead: 
         return TaskCentricPolicy.load(path)
     if lookahead == 1:
         return ReferencePolicy.load(path)
-    from b2ff_policy.reference.lookahead import LookaheadPolicy
 
     return LookaheadPolicy.load(path, lookahead)

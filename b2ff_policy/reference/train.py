@@ -16,9 +16,15 @@ import time
 from pathlib import Path
 from typing import Annotated, Any
 
+import h5py
 import numpy as np
+from tqdm import tqdm
 
 from b2ff_gym.flags import shown_default
+from b2ff_gym.suites import get_suite, num_tasks, suite_max_counts, task_meta
+from b2ff_policy.reference.data import concat_demos, familiar_rows, load_suite_demos
+from b2ff_policy.reference.features import ACTION_FEATURES, FeatureSpec, world_xy_masks
+from b2ff_policy.reference.policy import checkpoint_fingerprint
 
 PRESETS = ("default", "debug")
 
@@ -71,7 +77,6 @@ class TrainConfig:
     def resolved(self) -> TrainConfig:
         if self.preset not in PRESETS:
             raise ValueError(f"preset {self.preset!r} is not one of {', '.join(PRESETS)}")
-        from b2ff_policy.reference.features import ACTION_FEATURES
         from b2ff_policy.reference.task_centric import TASK
 
         if self.action_features not in (*ACTION_FEATURES, TASK):
@@ -97,16 +102,12 @@ class TrainConfig:
         if self.preset == "debug":
             cfg = dataclasses.replace(cfg, steps=2, batch=32, hidden=32, depth=1)
         if cfg.out is None:
-            from b2ff_gym.suites import get_suite
-
             cfg = dataclasses.replace(cfg, out=Path("runs/policy") / get_suite(cfg.suite).name)
         return cfg
 
 
 def suite_layout(suite: str) -> tuple[Any, dict[int, tuple[int, int]], list[str]]:
     """(FeatureSpec, per-task (n_objects, n_joints), instructions by task id) of a suite."""
-    from b2ff_gym.suites import get_suite, num_tasks, suite_max_counts, task_meta
-    from b2ff_policy.reference.features import FeatureSpec
 
     name = get_suite(suite).name
     n_slots, n_joints = suite_max_counts(name)
@@ -121,7 +122,6 @@ def suite_layout(suite: str) -> tuple[Any, dict[int, tuple[int, int]], list[str]
 def demo_source(path: Path) -> dict[str, Any]:
     """Provenance of one demo file for a checkpoint's config.json: where its start states came from and,
     for takeover demos, which policy version (fingerprint) drove the rollouts."""
-    import h5py
 
     with h5py.File(path, "r") as f:
         a = f["data"].attrs
@@ -138,10 +138,7 @@ def train_policy(cfg: TrainConfig) -> Path:
     import torch
     from safetensors.torch import save_file
 
-    from b2ff_gym.suites import get_suite
-    from b2ff_policy.reference.data import concat_demos, load_suite_demos
     from b2ff_policy.reference.model import EnsembleNet, ModelConfig
-    from b2ff_policy.reference.policy import checkpoint_fingerprint
 
     cfg = cfg.resolved()
     assert cfg.out is not None
@@ -172,7 +169,6 @@ def train_policy(cfg: TrainConfig) -> Path:
         mcfg: Any = TaskModelConfig(**sizes, task_slots=suite_task_slots(name, len(instructions)))
     else:
         mcfg = ModelConfig(**sizes)
-    from b2ff_policy.reference.features import world_xy_masks
 
     xy_masks = np.stack([world_xy_masks(spec, counts[t][0]) for t in range(len(instructions))])
     t0 = time.perf_counter()
@@ -181,8 +177,6 @@ def train_policy(cfg: TrainConfig) -> Path:
         norm["sd"] = norm["sd"].clamp(min=cfg.sd_floor)
     familiar = None
     if cfg.familiar_goals:
-        from b2ff_policy.reference.data import familiar_rows
-
         data.familiar, tau = familiar_rows(data, norm["sd"].numpy(), cfg.chunk_length, cfg.familiar_quantile)
         familiar = {
             "tau": tau,
@@ -282,7 +276,6 @@ def _fit(
     """Train one ForesightNet on ``data`` (normalisation ``norm``) from ``seed``, or from the weights
     ``init`` (fine-tuning: their normalisation kept). Returns (net, final losses)."""
     import torch
-    from tqdm import tqdm
 
     from b2ff_policy.reference.model import ForesightNet
     from b2ff_policy.reference.task_centric import TASK, TaskCentricNet

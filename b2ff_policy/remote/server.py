@@ -30,8 +30,13 @@ from typing import Annotated, Any
 import numpy as np
 import tyro
 
+from b2ff_gym.suites import get_suite
+from b2ff_policy import __version__
+from b2ff_policy.leaderboard import default_suites
+from b2ff_policy.policies import PolicySpec, fingerprint, make_policy
 from b2ff_policy.protocol import JittersMilestones, TaskInfo, capabilities, reset_policy
 from b2ff_policy.remote import wire
+from b2ff_policy.runs import set_torch_threads
 
 log = logging.getLogger("b2ff.serve")
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
@@ -62,7 +67,6 @@ class ServeConfig:
 
 def describe(policy: Any) -> dict[str, Any]:
     """The metadata of one served suite's policy: what a client checks before any episode."""
-    from b2ff_policy.policies import fingerprint
 
     caps = capabilities(policy)
     keys = getattr(policy, "obs_keys", None)
@@ -84,7 +88,6 @@ def describe(policy: Any) -> dict[str, Any]:
 
 def metadata(policies: dict[str, Any], cfg: ServeConfig) -> dict[str, Any]:
     """The frame sent on connect (openpi clients read it as the server's metadata)."""
-    from b2ff_policy import __version__
 
     return {
         "protocol": wire.PROTOCOL,
@@ -255,8 +258,6 @@ class PolicyServer:
     def _handle(self, connection: Any) -> None:
         from websockets.exceptions import ConnectionClosed
 
-        from b2ff_policy.runs import set_torch_threads
-
         # a thread's OpenMP team size is its own: set it in every connection's thread, or torch runs this
         # connection's calls on every core (other floats than the workers', and spinning threads)
         set_torch_threads(self.cfg.threads)
@@ -312,9 +313,6 @@ class PolicyServer:
 
 def make_policies(cfg: ServeConfig) -> dict[str, Any]:
     """The spec's policy for each served suite, made once (weights loaded once, shared by connections)."""
-    from b2ff_gym.suites import get_suite
-    from b2ff_policy.leaderboard import default_suites
-    from b2ff_policy.policies import PolicySpec, make_policy
 
     spec = PolicySpec.parse(cfg.policy)
     if spec.target in ("remote", "openpi"):
@@ -325,7 +323,6 @@ def make_policies(cfg: ServeConfig) -> dict[str, Any]:
 
 def serve(cfg: ServeConfig) -> None:
     """``b2ff serve``: make the policies, then answer until interrupted (Ctrl-C)."""
-    from b2ff_policy.runs import set_torch_threads
 
     if cfg.threads < 1:
         raise ValueError(f"threads must be >= 1, got {cfg.threads}")

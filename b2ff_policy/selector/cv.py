@@ -19,6 +19,7 @@ and ``<out>/b2ff`` and ``<out>/b2ff-abstain`` (selector dirs the rules load).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import time
@@ -30,9 +31,19 @@ import numpy as np
 
 from b2ff_gym.flags import shown_default
 from b2ff_policy.runs import single_torch_thread
-from b2ff_policy.selector.data import Group, key_fraction, split_by_init_state
+from b2ff_policy.selector.config import SelectorConfig
+from b2ff_policy.selector.data import Group, key_fraction, load_groups, split_by_init_state
 from b2ff_policy.selector.linear import LinearConfig, LinearSelector, choose, fit_linear
 from b2ff_policy.selector.scorers import AppCScorer
+from b2ff_policy.selector.train import (
+    FineTuneConfig,
+    SelectorTrainConfig,
+    WarmStartConfig,
+    _plain,
+    label_files,
+    save_selector,
+    train_seed,
+)
 
 MODES = {"b2ff": False, "b2ff-abstain": True}  # rule -> may it choose no-fix
 
@@ -51,10 +62,6 @@ class AppCLearner:
     fine_tune: bool = True
 
     def fit(self, groups: Sequence[Group], seed: int) -> AppCScorer:
-        import copy
-
-        from b2ff_policy.selector.config import SelectorConfig
-        from b2ff_policy.selector.train import FineTuneConfig, SelectorTrainConfig, WarmStartConfig, train_seed
 
         dims = tuple(sorted({(g.suite, int(g.obs.shape[0])) for g in groups}))
         model = SelectorConfig(
@@ -171,8 +178,6 @@ class SelectConfig:
 
 
 def load_all(paths: Sequence[Path]) -> list[Group]:
-    from b2ff_policy.selector.data import load_groups
-    from b2ff_policy.selector.train import label_files
 
     return load_groups(label_files(tuple(paths))) if paths else []
 
@@ -336,7 +341,6 @@ def select_selector(cfg: SelectConfig) -> dict[str, Any]:
 
 
 def _save_appc(scorer: AppCScorer, out: Path, meta: dict[str, Any]) -> None:
-    from b2ff_policy.selector.train import _plain, save_selector
 
     m = {**meta, "format": "b2ff-selector/1", "model": _plain(scorer.model.cfg)}
     m["model"]["input_dims"] = [list(x) for x in scorer.model.cfg.input_dims]

@@ -17,6 +17,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from b2ff_policy.oracle_data import load_oracle_dataset
+
 MAX_HISTORY = 4  # |H_f| (paper Sec. 4.1)
 MAX_CANDIDATES = 5  # |Delta|
 
@@ -91,7 +93,6 @@ class Group:
 
 def load_groups(paths: Sequence[str | Path]) -> list[Group]:
     """Every group of the given ``oracle_<suite>_<split>.hdf5`` files (contexts with candidates only)."""
-    from b2ff_policy.oracle_data import load_oracle_dataset
 
     out: list[Group] = []
     for p in paths:

@@ -15,7 +15,10 @@ from typing import Any
 
 import numpy as np
 
+from b2ff_gym.jobs import load_done
 from b2ff_policy.runs import row_key, single_torch_thread
+from b2ff_policy.selector.data import load_groups
+from b2ff_policy.selector.linear import choose
 from b2ff_policy.selector.scorers import load_scorer
 
 
@@ -31,9 +34,6 @@ def offline_rows(
 
 
 def _offline_rows(selector: str | Path, run: Path, split: str, rule: str) -> list[dict[str, Any]]:
-    from b2ff_gym.jobs import load_done
-    from b2ff_policy.selector.data import load_groups
-    from b2ff_policy.selector.linear import choose
 
     if rule not in ("b2ff", "b2ff-abstain"):
         raise ValueError(f"offline scoring is for the b2ff and b2ff-abstain rules, not {rule!r}")

@@ -26,9 +26,11 @@ from typing import Annotated, Any
 import tyro
 
 from b2ff_policy.harness import EvalConfig
-from b2ff_policy.leaderboard import ENTRY_CACHE, LeaderboardConfig
+from b2ff_policy.leaderboard import ENTRY_CACHE, LeaderboardConfig, run_leaderboard
+from b2ff_policy.oracle_data import label_mix, load_oracle_dataset
 from b2ff_policy.provenance import LABELS_SCHEMA, schema_comment
 from b2ff_policy.recovery import RecoveryConfig
+from b2ff_policy.selector.ceiling import ceiling_markdown, label_ceiling
 
 LABEL_RULES = ("no-fix", "oracle")
 
@@ -98,9 +100,6 @@ class LabelsConfig:
 def collect_labels(cfg: LabelsConfig | LeaderboardConfig) -> dict[str, Any]:
     """Run (or resume) the label board and write the per-suite label report; returns it. A
     ``LeaderboardConfig`` gives the board in full (its rules must hold no-fix and oracle)."""
-    from b2ff_policy.leaderboard import run_leaderboard
-    from b2ff_policy.oracle_data import label_mix, load_oracle_dataset
-    from b2ff_policy.selector.ceiling import ceiling_markdown, label_ceiling
 
     board = cfg.board() if isinstance(cfg, LabelsConfig) else cfg
     missing = [r for r in LABEL_RULES if r not in board.eval.rule_names()]

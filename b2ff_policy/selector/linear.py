@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from safetensors.numpy import load_file, save_file
 
 from b2ff_policy.selector.data import Group
 
@@ -153,7 +154,6 @@ class LinearSelector:
         return out
 
     def save(self, out: str | Path, extra: dict[str, Any] | None = None) -> Path:
-        from safetensors.numpy import save_file
 
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -166,7 +166,6 @@ class LinearSelector:
 
     @staticmethod
     def load(path: str | Path) -> LinearSelector:
-        from safetensors.numpy import load_file
 
         path = Path(path)
         meta = json.loads((path / "config.json").read_text())

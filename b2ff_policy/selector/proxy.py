@@ -18,8 +18,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 from numpy.typing import NDArray
+from tqdm import tqdm
+
+from b2ff_gym.suites import get_suite
+from b2ff_policy.policies import make_policy
+from b2ff_policy.protocol import reset_policy
 
 BUCKETS = ((1, 2), (3, 4), (5, 8), (9, 16), (17, None))  # chunk-gap buckets (App. D.2)
 
@@ -60,12 +66,6 @@ def chunk_gap(a: NDArray[np.int64], b: NDArray[np.int64], chunk: int) -> NDArray
 def load_trajectories(spec: str, demo_dirs: Sequence[Path], suites: Sequence[str], per_task: int | None) -> list:
     """Every demo of ``<dir>/<suite>.hdf5`` encoded by the suite's policy (its ``obs/*`` datasets are
     the observation keys it was recorded with)."""
-    import h5py
-    from tqdm import tqdm
-
-    from b2ff_gym.suites import get_suite
-    from b2ff_policy.policies import make_policy
-    from b2ff_policy.protocol import reset_policy
 
     out: list[Trajectory] = []
     for s in suites:
@@ -162,7 +162,6 @@ def proxy_losses(
 def train_proxy(model: Any, trajs: Sequence[Trajectory], cfg: ProxyConfig, seed: int) -> dict[str, Any]:
     """Stage 1 on ``model``'s step and pair projectors, in place; returns the metrics (test part too)."""
     import torch
-    from tqdm import tqdm
 
     train, val, test = split_trajectories(trajs)
     head = torch.nn.Linear(model.cfg.width, len(BUCKETS))  # the gap head, discarded afterwards

@@ -15,14 +15,19 @@ the suite, with another feature dim, or trained on another policy version raises
 
 from __future__ import annotations
 
+import hashlib
+import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from b2ff_policy.policies import fingerprint
 from b2ff_policy.protocol import encode_many
 from b2ff_policy.selection import Selection
+from b2ff_policy.selector.data import Group
+from b2ff_policy.selector.linear import choose
 from b2ff_policy.selector.scorers import load_scorer
 
 # the shipped selectors of the reference policy (one for the four suites), per rule
@@ -66,14 +71,12 @@ def selector_path(selector: str | Path | Sequence[str] | None, rule: str) -> Pat
 
 
 def _meta(path: Path) -> dict[str, Any]:
-    import json
 
     return json.loads((path / "config.json").read_text())
 
 
 def selector_mismatch(path: str | Path, policy: Any, suite: str, label: str | None = None) -> str | None:
     """Why the selector at ``path`` cannot serve ``policy`` (named ``label``, its spec) on ``suite``, or None."""
-    from b2ff_policy.policies import fingerprint
 
     path = Path(path)
     if not (path / "config.json").exists():
@@ -123,7 +126,6 @@ def find_selector(
 def selector_sha(path: str | Path) -> str:
     """A fingerprint of the selector at ``path`` (its config.json and weights): rows carry it, so a
     resumed board never mixes rows of two selectors."""
-    import hashlib
 
     path = Path(path)
     h = hashlib.sha256()
@@ -162,7 +164,6 @@ class B2FFSelector:
         """The recovery context as a label-free ``Group``: encode(o_f), encode(H_f), encode(C_f), as far
         as the selector reads them (``inputs``): a constant reads the offsets alone, a linear model o_f,
         the oldest of H_f and C_f; the App. C model all of them."""
-        from b2ff_policy.selector.data import Group
 
         if self.model is None:
             raise RuntimeError(
@@ -197,7 +198,6 @@ class B2FFSelector:
         )
 
     def select(self, ctx: Any) -> Any:
-        from b2ff_policy.selector.linear import choose
 
         # the same scoring as offline evaluation (selector/evaluate.py), so offline = online by construction
         group = self.group(ctx)

@@ -20,9 +20,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from b2ff_policy.selector.config import SelectorConfig
-from b2ff_policy.selector.proxy import ProxyConfig
+from b2ff_policy.selector.data import batches, collate, load_groups, split_by_instance
+from b2ff_policy.selector.proxy import ProxyConfig, load_trajectories, train_proxy
 
 PRESETS = ("default", "debug")
 
@@ -119,8 +121,6 @@ def top1(model: Any, groups: list, batch: int = 64, abstain: bool = False) -> fl
     label for a file of one draw) of each group's highest-scoring option."""
     import torch
 
-    from b2ff_policy.selector.data import batches, collate
-
     if not groups:
         return float("nan")
     hits = 0.0
@@ -153,9 +153,7 @@ def train_seed(
     """Stages 1 (with ``trajs``), 3a and 3b for one seed; returns the final model and per-epoch metrics.
     ``on_epoch(model, metrics)`` after every epoch (early stopping keeps the best state there)."""
     import torch
-    from tqdm import tqdm
 
-    from b2ff_policy.selector.data import batches, collate
     from b2ff_policy.selector.losses import fine_tune_loss, group_weights, warm_start_loss
     from b2ff_policy.selector.model import Selector
 
@@ -169,8 +167,6 @@ def train_seed(
         train = [g for g in train if g.no_fix_rate is not None]
     hist: dict[str, Any] = {"warm": [], "fine": []}
     if trajs:
-        from b2ff_policy.selector.proxy import train_proxy
-
         hist["proxy"] = train_proxy(model, trajs, cfg.proxy, seed)
     w = cfg.warm
     opt = torch.optim.AdamW(model.parameters(), lr=w.lr, weight_decay=w.weight_decay)
@@ -236,8 +232,6 @@ def train_selector(cfg: SelectorTrainConfig) -> Path:
     """Train every seed, save the best by averaged validation top-1; returns the checkpoint dir."""
     import torch
 
-    from b2ff_policy.selector.data import load_groups, split_by_instance
-
     cfg = cfg.resolved()
     torch.set_num_threads(cfg.threads)
     files = label_files(cfg.labels)
@@ -253,8 +247,6 @@ def train_selector(cfg: SelectorTrainConfig) -> Path:
     t0 = time.perf_counter()
     trajs = None
     if cfg.proxy_init:
-        from b2ff_policy.selector.proxy import load_trajectories
-
         trajs = load_trajectories(cfg.policy, cfg.demos, sorted(dims), cfg.proxy.demos_per_task)
         bad = {t.suite for t in trajs if t.feats.shape[1] != dims[t.suite]}
         if bad:
