@@ -337,7 +337,6 @@ def test_detector_counts_detection_delay_early_and_false_triggers():
 def test_calibration_rollouts_start_from_sampled_placements_only(monkeypatch, tmp_path):
     """Calibration never reads the standard init states (they measure false triggers) nor a test instance."""
     import b2ff_gym.env
-    import b2ff_policy.policies
     from b2ff_policy.online import collect
 
     seen = []
@@ -356,7 +355,7 @@ def test_calibration_rollouts_start_from_sampled_placements_only(monkeypatch, tm
             pass
 
     monkeypatch.setattr(b2ff_gym.env, "B2FFLiberoEnv", Env)
-    monkeypatch.setattr(b2ff_policy.policies, "make_policy", lambda spec, suite: DeterministicFake())
+    monkeypatch.setattr(collect, "make_policy", lambda spec, suite: DeterministicFake())
     rows = collect._run_task(("fake", "Object", 3, [0, 1, 2], "exact"))
     assert seen == [{"task_id": 3, "placement_seed": collect.CALIBRATION_SEED_BASE + r} for r in range(3)]
     assert all(len(r["states"]) == len(r["chunks"]) + 1 for r in rows)
