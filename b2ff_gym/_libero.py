@@ -110,7 +110,6 @@ def fixture_xml_poses(robosuite_env: Any) -> list[tuple[int, np.ndarray, np.ndar
     """(body id, pos, quat wxyz) of every fixture's root body as written in the model XML (MuJoCo's
     defaults 0 0 0 / 1 0 0 0 where absent): where a freshly built model has them, before LIBERO's
     reset moves them to their sampled placement."""
-
     root = ET.fromstring(robosuite_env.model.get_xml())
     out = []
     for obj in robosuite_env.fixtures_dict.values():

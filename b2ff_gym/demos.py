@@ -329,7 +329,6 @@ def build_suite_file(cfg: CollectConfig, suite: str, tasks: list[int]) -> Path:
     """Merge the suite's successful shards (at most ``n_demos`` per task of ``tasks``) into
     ``<out>/<suite>.hdf5``. Other tasks with shards in the directory stay in the file with all their demos:
     recollecting one task into a full directory updates that task and keeps the others."""
-
     done = _done_shards(cfg.out, suite)
     d = shard_dir(cfg.out, suite)
     keep: list[dict[str, Any]] = []
@@ -375,7 +374,6 @@ def build_suite_file(cfg: CollectConfig, suite: str, tasks: list[int]) -> Path:
 # ---------------------------------------------------------------------- loading / rendering
 def load_demos(path: str | Path) -> dict[str, dict[str, Any]]:
     """All demos of a suite file as ``{key: {"attrs": ..., dataset name: array}}`` (small files only)."""
-
     res: dict[str, dict[str, Any]] = {}
     with h5py.File(path, "r") as f:
         for key, g in f["data"].items():
@@ -389,7 +387,6 @@ def load_demos(path: str | Path) -> dict[str, dict[str, Any]]:
 
 def render_demos(cfg: RenderConfig) -> list[Path]:
     """Replay each demo's states (kinematics only: ``mj_forward``) and render the chosen cameras."""
-
     from b2ff_gym.env import B2FFLiberoEnv
     from b2ff_gym.render import render_camera
 

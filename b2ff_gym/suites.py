@@ -86,7 +86,6 @@ def unpad_object_state(obj: Any, n_objects: int, n_joints: int, n_slots: int, n_
     """A task's exact ``object_state`` (7 * n_objects + n_joints,) from either that or the suite-padded
     layout an env made without ``task_id`` returns (n_slots object slots, then n_joint_slots joints,
     empty ones zero). Raises ValueError for any other size."""
-
     obj = np.asarray(obj)
     exact, padded = 7 * n_objects + n_joints, 7 * n_slots + n_joint_slots
     if obj.shape[-1] == padded != exact:
@@ -98,7 +97,6 @@ def unpad_object_state(obj: Any, n_objects: int, n_joints: int, n_slots: int, n_
 
 def build_meta() -> dict[str, list[dict[str, Any]]]:
     """Read every task's metadata from LIBERO (builds each model once: ~3 s a task)."""
-
     out: dict[str, list[dict[str, Any]]] = {}
     for spec in SUITES.values():
         tasks = []

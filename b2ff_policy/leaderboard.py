@@ -257,7 +257,6 @@ def _oracle_path(cfg: LeaderboardConfig, suite: str) -> Path:
 # ---------------------------------------------------------------------- main
 def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
     """Run (resumably) and write the report; returns the JSON summary."""
-
     cfg.validate()
     rules = cfg.eval.rule_names()
     seed = cfg.eval.seed
@@ -431,7 +430,6 @@ def run_leaderboard(cfg: LeaderboardConfig) -> dict[str, Any]:
 
 def _selector_of(cfg: LeaderboardConfig, policy: Any, suite: str, rule: str) -> Path:
     """The selector dir that learned ``rule`` uses on ``suite`` (``--selector``, else the defaults)."""
-
     label = PolicySpec.parse(cfg.policy).label(suite)
     return find_selector(policy, suite, selector_path(cfg.eval.selector, rule), rule, label)
 
@@ -442,7 +440,6 @@ def _with_selector(
     """The ``b2ff`` rules need a selector trained for this policy on every suite: checked here, before any
     episode. Asked for by name, a missing one is an error; in the default rule set it is left out with a
     note (a third-party policy still gets its board)."""
-
     notes: list[str] = []
     if not is_foresight(policy_of(suites[0])):  # actions-only: no bank, so no-fix (and what needs no foresight)
         if cfg.eval.rules:
@@ -473,7 +470,6 @@ def _with_selector(
 
 def default_suites(spec: PolicySpec) -> list[str]:
     """The reference policy on its shipped checkpoints: the suites that have one; any other policy: all."""
-
     if spec.target == "reference" and "checkpoint" not in dict(spec.kwargs):
         return [s for s in SUITES if (CHECKPOINTS / s / "config.json").exists()]
     return list(SUITES)
@@ -493,7 +489,6 @@ def _open_provenance(
     A session that writes no rows (a finished board reported again) is neither checked nor recorded,
     except that a directory without the file gets one. A suite's policy is made here (to fingerprint it)
     only where an earlier session of the same spec recorded one; the rest come from the rows."""
-
     old = provenance.read(cfg.out)
     if old is not None and not will_write:
         return {"doc": old, "mixed": old.get("mixed", []), "opened": False}
@@ -539,7 +534,6 @@ def _check_fingerprint(
 ) -> None:
     """Refuse to resume into rows of another version of the policy (its code or weights changed since),
     or rows without a fingerprint. Only when rows exist is the policy made here, to fingerprint it."""
-
     rows = [r for k, r in done.items() if k[0] == label and k[1] in ids]
     if not rows:
         return
@@ -559,7 +553,6 @@ def _check_selectors(
     done: dict, rules: tuple[str, ...], policy_of: Callable[[str], Any], cfg: LeaderboardConfig, suites: list[str]
 ) -> None:
     """Refuse to resume into rows of a learned rule that another selector chose (its ``selector_sha``)."""
-
     plain = {parse_rule_label(r)[0] for r in rules}
     for rule in LEARNED:
         for s in suites if rule in plain else ():

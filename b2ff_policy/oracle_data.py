@@ -49,7 +49,6 @@ def write_sample(
     draw: int | None = None,
 ) -> None:
     """Add (or replace) one sample (gzip-compressed arrays). Single writer: the leaderboard's main process."""
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with h5py.File(path, "a") as f:
@@ -73,7 +72,6 @@ def write_sample(
 
 def has_sample(path: str | Path, instance: str, seed: int, *, draw: int | None = None, draws: int = 1) -> bool:
     """Whether the sample exists and holds at least ``draws`` draws (a K = 1 sample lacks draws 1..)."""
-
     path = Path(path)
     if not path.exists():
         return False
@@ -88,7 +86,6 @@ def has_sample(path: str | Path, instance: str, seed: int, *, draw: int | None =
 
 def load_oracle_dataset(path: str | Path) -> list[dict[str, Any]]:
     """Every sample: its arrays by name (``obs/state``, ``history/state``, ``labels``, ...) and ``attrs``."""
-
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path} not found: run `b2ff leaderboard` with the oracle rule to create it")

@@ -131,7 +131,6 @@ def make_policy(spec: str | PolicySpec = DEFAULT_POLICY, suite: str = "Goal", **
     """The policy of ``spec`` for ``suite`` (``make_policy("reference", "Goal", checkpoint=...)``);
     ``kwargs`` add to (and override) the spec's keywords. A factory may return an actions-only policy
     (``protocol.ActionPolicy``) that says so with ``actions_only = True``: it runs ``no-fix`` only."""
-
     spec = spec if isinstance(spec, PolicySpec) else PolicySpec.parse(spec)
     suite = get_suite(suite).name
     factory = resolve_factory(spec.target)

@@ -333,7 +333,6 @@ def check_observations(policy: Any, env: Any) -> None:
 
 def accepts_task(policy: Any) -> bool:
     """Whether ``policy.reset`` takes the ``task`` keyword (policies written before it do not)."""
-
     try:
         params = inspect.signature(getattr(policy, "reset", None)).parameters
     except (TypeError, ValueError):

@@ -89,7 +89,6 @@ def git_commit() -> dict[str, Any] | None:
 def instance_hashes(suites: list[str], split: str) -> dict[str, str]:
     """SHA-256 of each committed instance file (``b2ff_gym/data/instances``) of ``suites`` on ``split``:
     row ids name instances, so regenerated files under the same ids are other instances."""
-
     out = {}
     for s in suites:
         path = instance_path(s, split)

@@ -94,7 +94,6 @@ def _filmstrip(env, policy, inst, cfg, done, label, summary, rules, ep, shown_ru
     """The bank imagined from o_0 (rebuilt: it depends on o_0 only), C_f framed (green: the oracle's
     successful candidates, blue: failing ones), the best bank rule's choice boxed red; below, the frames
     the video's rule reached at each decision point."""
-
     obs0, _ = start_episode(env, policy, instance_options(inst), seed=cfg.eval.seed)
     bank = FamiliarFutureBank.build(policy, obs0, cfg.eval.recovery.bank.size)
     row = lambda r: done.get((label, inst["id"], r, cfg.eval.seed, 0))  # noqa: E731

@@ -299,7 +299,6 @@ def needs_foresight(rule: Any) -> bool:
 
 def check_actions_only(policy: Any, rules: list[str]) -> None:
     """One clear error when an actions-only ``policy`` is asked for rules that need a bank."""
-
     bad = [r for r in rules if needs_foresight(r)]
     if bad:
         can = [r for r in RULES if not needs_foresight(r)]

@@ -45,6 +45,5 @@ def create(kind: str, table: dict[str, Any], name: str, **kwargs: Any) -> Any:
 def factory_options(table: dict[str, Any], name: str, **available: Any) -> dict[str, Any]:
     """The run options that ``table[name]``'s factory takes, among ``available`` (None values left out):
     the harness passes each rule or trigger only what it declares."""
-
     params = inspect.signature(table[name]).parameters if name in table else {}
     return {k: v for k, v in available.items() if k in params and v is not None}

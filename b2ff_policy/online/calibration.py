@@ -112,7 +112,6 @@ def calibrate_suite(
 
 def save(cals: list[SuiteCalibration], out: str | Path, config: CalibrationConfig, extra: dict | None = None) -> Path:
     """Write (or update: other suites already there are kept) a calibration dir."""
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     meta: dict[str, Any] = {"format": FORMAT, "suites": {}}
@@ -172,7 +171,6 @@ def rethreshold(src: str | Path, out: str | Path, settings: dict[str, tuple[floa
     """A copy of calibration ``src`` at ``out`` whose suites in ``settings`` (suite -> (quantile, margin))
     get thresholds from their stored out-of-fold maxima; the models are unchanged. ``why`` (how the
     setting was chosen) goes into the lineage."""
-
     src, out = Path(src), Path(out)
     meta = json.loads((src / "config.json").read_text())
     for suite, (q, m) in settings.items():
@@ -191,13 +189,11 @@ def rethreshold(src: str | Path, out: str | Path, settings: dict[str, tuple[floa
 
 def calibration_sha(path: str | Path) -> str:
     """16 hex digits over a calibration dir's config.json and weights (the checkpoints' own fingerprint)."""
-
     return checkpoint_fingerprint(path)
 
 
 def load(path: str | Path, suite: str) -> SuiteCalibration:
     """One suite's calibration from a dir written by ``save``; a clear error if it has none."""
-
     path = Path(path)
     if not (path / "config.json").exists():
         raise ValueError(

@@ -195,7 +195,6 @@ def _counts(summaries: list[dict[str, Any]]) -> dict[str, int]:
 
 def collect_takeovers(cfg: TakeoverConfig) -> Path:
     """Collect (resumably, in parallel) and build ``<out>/<suite>.hdf5``; returns its path."""
-
     suite = get_suite(cfg.suite).name
     ckpt = str(cfg.checkpoint or shipped_checkpoint(suite))
     sha = checkpoint_fingerprint(ckpt)
@@ -245,7 +244,6 @@ def collect_takeovers(cfg: TakeoverConfig) -> Path:
 
 def build_takeover_file(cfg: TakeoverConfig, suite: str, tasks: list[int], ckpt: str, sha: str = "") -> Path:
     """Merge the rollouts' demo shards of ``tasks`` into ``<out>/<suite>.hdf5`` (collect-demos' layout)."""
-
     done = _done(cfg.out, suite)
     d = shard_dir(cfg.out, suite)
     stats: dict[str, dict[str, int]] = {}
@@ -333,7 +331,6 @@ def _per_round(values: tuple[Any, ...], k: int) -> Any:
 
 def _takeover_counts(path: Path) -> tuple[int, int]:
     """(takeover demos, failed policy rollouts) of a built takeover file."""
-
     with h5py.File(path, "r") as f:
         per_task = json.loads(f["data"].attrs["per_task"])
         return int(f["data"].attrs["n_demos"]), sum(v["policy_failed"] for v in per_task.values())
@@ -341,7 +338,6 @@ def _takeover_counts(path: Path) -> tuple[int, int]:
 
 def run_dagger(cfg: DaggerConfig) -> Path:
     """Run (or resume) every round; returns the last round's checkpoint dir."""
-
     suite = get_suite(cfg.suite).name
     if cfg.rounds < 0:
         raise ValueError(f"rounds must be >= 0, not {cfg.rounds}")

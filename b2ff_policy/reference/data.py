@@ -87,7 +87,6 @@ class DemoArrays:
 
 def load_suite_demos(path: Path, spec: FeatureSpec, task_counts: dict[int, tuple[int, int]]) -> DemoArrays:
     """Features and labels of every demo in ``path``; ``task_counts[task] = (n_objects, n_joints)``."""
-
     if not path.exists():
         raise FileNotFoundError(
             f"{path} not found: run `b2ff collect-demos` (takeover demos: `b2ff collect-takeovers`) first; "

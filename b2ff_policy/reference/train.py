@@ -108,7 +108,6 @@ class TrainConfig:
 
 def suite_layout(suite: str) -> tuple[Any, dict[int, tuple[int, int]], list[str]]:
     """(FeatureSpec, per-task (n_objects, n_joints), instructions by task id) of a suite."""
-
     name = get_suite(suite).name
     n_slots, n_joints = suite_max_counts(name)
     counts, instr = {}, []
@@ -122,7 +121,6 @@ def suite_layout(suite: str) -> tuple[Any, dict[int, tuple[int, int]], list[str]
 def demo_source(path: Path) -> dict[str, Any]:
     """Provenance of one demo file for a checkpoint's config.json: where its start states came from and,
     for takeover demos, which policy version (fingerprint) drove the rollouts."""
-
     with h5py.File(path, "r") as f:
         a = f["data"].attrs
         src: dict[str, Any] = {"path": str(path), "placements": str(a.get("placements", "init-states"))}

@@ -67,7 +67,6 @@ class ServeConfig:
 
 def describe(policy: Any) -> dict[str, Any]:
     """The metadata of one served suite's policy: what a client checks before any episode."""
-
     caps = capabilities(policy)
     keys = getattr(policy, "obs_keys", None)
     return {
@@ -88,7 +87,6 @@ def describe(policy: Any) -> dict[str, Any]:
 
 def metadata(policies: dict[str, Any], cfg: ServeConfig) -> dict[str, Any]:
     """The frame sent on connect (openpi clients read it as the server's metadata)."""
-
     return {
         "protocol": wire.PROTOCOL,
         "server": "b2ff",
@@ -313,7 +311,6 @@ class PolicyServer:
 
 def make_policies(cfg: ServeConfig) -> dict[str, Any]:
     """The spec's policy for each served suite, made once (weights loaded once, shared by connections)."""
-
     spec = PolicySpec.parse(cfg.policy)
     if spec.target in ("remote", "openpi"):
         raise ValueError(f"b2ff serve serves a local policy, not {spec.target!r} (that is a client)")
@@ -323,7 +320,6 @@ def make_policies(cfg: ServeConfig) -> dict[str, Any]:
 
 def serve(cfg: ServeConfig) -> None:
     """``b2ff serve``: make the policies, then answer until interrupted (Ctrl-C)."""
-
     if cfg.threads < 1:
         raise ValueError(f"threads must be >= 1, got {cfg.threads}")
     set_torch_threads(cfg.threads)

@@ -93,7 +93,6 @@ class Group:
 
 def load_groups(paths: Sequence[str | Path]) -> list[Group]:
     """Every group of the given ``oracle_<suite>_<split>.hdf5`` files (contexts with candidates only)."""
-
     out: list[Group] = []
     for p in paths:
         for s in load_oracle_dataset(p):

@@ -28,7 +28,6 @@ def offline_rows(
     """One row per (instance) of the label run in ``run`` (a collect-labels or leaderboard out dir with
     ``no-fix`` and ``oracle`` rows): the ``b2ff`` (or ``b2ff-abstain``) rule's success, chosen candidate
     position and rank info; ``expected``: the chosen option's success rate over the run's draws."""
-
     with single_torch_thread():  # as the leaderboard's workers score online: the same floats
         return _offline_rows(selector, Path(run), split, rule)
 

@@ -100,7 +100,6 @@ class LabelsConfig:
 def collect_labels(cfg: LabelsConfig | LeaderboardConfig) -> dict[str, Any]:
     """Run (or resume) the label board and write the per-suite label report; returns it. A
     ``LeaderboardConfig`` gives the board in full (its rules must hold no-fix and oracle)."""
-
     board = cfg.board() if isinstance(cfg, LabelsConfig) else cfg
     missing = [r for r in LABEL_RULES if r not in board.eval.rule_names()]
     if missing:

@@ -66,7 +66,6 @@ def chunk_gap(a: NDArray[np.int64], b: NDArray[np.int64], chunk: int) -> NDArray
 def load_trajectories(spec: str, demo_dirs: Sequence[Path], suites: Sequence[str], per_task: int | None) -> list:
     """Every demo of ``<dir>/<suite>.hdf5`` encoded by the suite's policy (its ``obs/*`` datasets are
     the observation keys it was recorded with)."""
-
     out: list[Trajectory] = []
     for s in suites:
         suite = get_suite(s).name

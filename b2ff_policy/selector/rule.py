@@ -77,7 +77,6 @@ def _meta(path: Path) -> dict[str, Any]:
 
 def selector_mismatch(path: str | Path, policy: Any, suite: str, label: str | None = None) -> str | None:
     """Why the selector at ``path`` cannot serve ``policy`` (named ``label``, its spec) on ``suite``, or None."""
-
     path = Path(path)
     if not (path / "config.json").exists():
         return f"no selector at {path} (config.json + model.safetensors)"
@@ -126,7 +125,6 @@ def find_selector(
 def selector_sha(path: str | Path) -> str:
     """A fingerprint of the selector at ``path`` (its config.json and weights): rows carry it, so a
     resumed board never mixes rows of two selectors."""
-
     path = Path(path)
     h = hashlib.sha256()
     for name in ("config.json", "model.safetensors"):
@@ -164,7 +162,6 @@ class B2FFSelector:
         """The recovery context as a label-free ``Group``: encode(o_f), encode(H_f), encode(C_f), as far
         as the selector reads them (``inputs``): a constant reads the offsets alone, a linear model o_f,
         the oldest of H_f and C_f; the App. C model all of them."""
-
         if self.model is None:
             raise RuntimeError(
                 f"rule {self.name!r} is not bound: create it with make_rule({self.name!r}, policy=..., suite=...)"
