@@ -7,6 +7,10 @@ observation: v_0 = o_0, v_m = imagine(v_{m-1}) for m = 1..M. At recovery index f
 
 after a deterministic *tail extension*: if max_d (f+d) exceeds the bank, imagination continues from
 the last milestone until that index exists. Indices below 1 are dropped, never extended backward.
+
+With a bank spacing S > 1 (``BankConfig.spacing``, for a policy whose action head aims several chunks
+ahead: "goals at several horizons, with the bank's spacing to match") the candidates are S milestones
+apart, C_f = { v_{f+S*d} }: d still counts candidates, so every rule and selector keeps its offsets.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ class BankConfig:
 
     size: int = 12  # M_0: milestones imagined before execution
     offsets: tuple[int, ...] = (-1, 0, 1, 2, 4)  # Delta: candidate offsets around the recovery index f
+    spacing: int = 1  # S: candidate d is milestone f + S*d (1: the paper's one-chunk milestones)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,12 +76,16 @@ class FamiliarFutureBank:
             self.milestones.append(_indexed(self.policy.imagine(self.milestones[-1]), nxt))
             self.extended += 1
 
-    def candidates(self, f: int, offsets: tuple[int, ...]) -> list[Candidate]:
-        """BuildCandidates(B, f, Delta): the valid candidates in the order of ``offsets``."""
+    def candidates(self, f: int, offsets: tuple[int, ...], spacing: int = 1) -> list[Candidate]:
+        """BuildCandidates(B, f, Delta): the valid candidates in the order of ``offsets``, candidate d at
+        bank index f + spacing*d."""
         if not offsets:
             raise ValueError("candidate offsets are empty")
-        self.extend_to(max(f + d for d in offsets))
-        return [Candidate(d, f + d, self[f + d]) for d in offsets if 1 <= f + d <= len(self.milestones)]
+        if spacing < 1:
+            raise ValueError(f"bank spacing must be >= 1, got {spacing}")
+        idx = [(d, f + spacing * d) for d in offsets]
+        self.extend_to(max(m for _, m in idx))
+        return [Candidate(d, m, self[m]) for d, m in idx if 1 <= m <= len(self.milestones)]
 
     @property
     def nbytes(self) -> int:

@@ -14,7 +14,8 @@ from b2ff_gym.cli import Command, run_cli
 from b2ff_policy.display import ShowBankConfig
 from b2ff_policy.leaderboard import LEADERBOARD_PRESETS, LeaderboardConfig
 from b2ff_policy.online.collect import CalibrateTriggerConfig
-from b2ff_policy.reference.dagger import DaggerConfig, TakeoverConfig
+from b2ff_policy.reference.dagger import DaggerConfig
+from b2ff_policy.reference.takeovers import TakeoverConfig
 from b2ff_policy.reference.train import TrainConfig
 from b2ff_policy.remote.server import ServeConfig
 from b2ff_policy.selector.cv import SelectConfig
@@ -25,7 +26,7 @@ from b2ff_policy.trace import TraceSummaryConfig
 COMMANDS: dict[str, Command] = {
     **GYM_COMMANDS,
     "train-policy": (TrainConfig, "b2ff_policy.reference.train:train_policy"),
-    "collect-takeovers": (TakeoverConfig, "b2ff_policy.reference.dagger:collect_takeovers"),
+    "collect-takeovers": (TakeoverConfig, "b2ff_policy.reference.takeovers:collect_takeovers"),
     "dagger": (DaggerConfig, "b2ff_policy.reference.dagger:run_dagger"),
     "show-bank": (ShowBankConfig, "b2ff_policy.display:show_bank"),
     "leaderboard": (LeaderboardConfig, "b2ff_policy.leaderboard:run_leaderboard"),

@@ -174,7 +174,7 @@ class EntryCache:
             "obs_mode": caps.obs_mode,
             "camera": list(getattr(raw, "camera_size", ()) or ()),
             "trigger": config.trigger,
-            "recovery": dataclasses.asdict(config.recovery),
+            "recovery": _prefix_recovery(config.recovery),
             "seed": config.seed,
             "machine": dict(machine()),
         }
@@ -238,3 +238,11 @@ class EntryCache:
 def stored_bytes(root: str | Path) -> int:
     """What the cache in ``root`` holds on disk."""
     return int(sum(p.stat().st_size for p in Path(root).glob("*") if p.is_file()))
+
+
+def _prefix_recovery(recovery: Any) -> dict[str, Any]:
+    """The recovery config as the prefix's key sees it: the bank's spacing only places the candidates
+    around f, after the prefix ends, so it is left out (entries stay shared across spacings)."""
+    d = dataclasses.asdict(recovery)
+    d["bank"].pop("spacing", None)
+    return d

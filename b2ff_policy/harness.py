@@ -6,7 +6,7 @@ branches every rule from that exact state (a paired design: all rules meet the s
 Rules that hold one candidate of C_f fixed for the window (``holds_selection``) and pick the same
 candidate produce the same episode, so each candidate's branch runs once and is shared, also with the
 candidate oracle (paper App. F: run every candidate, succeed if any does), whose per-candidate labels
-are the counterfactual supervision of the learned selector (``oracle_context``).
+are the counterfactual supervision of the learned selector (``oracle_data.oracle_context``).
 
 Without branching (``branching="off"``, or a policy that is not ``deterministic``) each rule runs its
 own episode from reset, exactly like ``run_recovery_episode``.
@@ -27,20 +27,18 @@ import time
 from collections.abc import Sequence
 from typing import Annotated, Any
 
-import numpy as np
-
 from b2ff_gym.flags import shown_default
 from b2ff_gym.instances import failure_of
 from b2ff_gym.physics import PHYSICS
 from b2ff_gym.snapshot import find_snapshotable
 from b2ff_policy.draws import DRAW_FROM, ActionNoise, draw_seed
 from b2ff_policy.entry_cache import Entry, EntryCache, apply_wrapper_state, cacheable, wrapper_state
+from b2ff_policy.oracle_data import oracle_context
 from b2ff_policy.protocol import (
     ForesightPolicy,
     Observation,
     capabilities,
     check_observations,
-    encode_many,
     is_foresight,
 )
 from b2ff_policy.recovery import RecoveryConfig, RecoveryWrapper, check_actions_only
@@ -321,7 +319,7 @@ def run_instance(
     action_chunk=L``); ``draws`` default ``range(config.draws)``, rows ordered by draw, then rule.
 
     With ``want_context`` the row of a rule that needs the snapshot (the candidate oracle) carries
-    ``"_context"``: the recovery context and labels as arrays (``oracle_context``), for the caller to
+    ``"_context"``: the recovery context and labels as arrays (``oracle_data.oracle_context``), for the caller to
     store; it is not JSON.
     """
     bound = {"policy": policy, "suite": instance.get("suite")}
@@ -544,29 +542,3 @@ def _offline_row(
     if want_context:
         row["_context"] = oracle_context(ctx, labels, [r.sim_steps for r in runs])
     return row
-
-
-def oracle_context(ctx: Any, labels: list[bool], steps: list[int]) -> dict[str, np.ndarray]:
-    """The recovery context and per-candidate labels as arrays: the learned selector's training
-    sample (o_f, H_f, C_f, their encodings in the policy's frozen space; success of each candidate)."""
-    pol = ctx.policy
-    out: dict[str, np.ndarray] = {
-        "f": np.asarray(ctx.f, np.int64),
-        "labels": np.asarray(labels, bool),
-        "candidate_sim_steps": np.asarray(steps, np.int64),
-        "candidate_offsets": np.asarray([c.offset for c in ctx.candidates], np.int64),
-        "candidate_indices": np.asarray([c.index for c in ctx.candidates], np.int64),
-        "candidate_encodings": ctx.encodings(),
-        "obs_encoding": np.asarray(pol.encode(ctx.obs), np.float32),
-        "history_encodings": encode_many(pol, list(ctx.history)),
-    }
-    payloads = [c.milestone.payload for c in ctx.candidates]
-    if isinstance(payloads[0], dict):  # a dict payload: one array per field (candidate_payloads/<field>)
-        for k in payloads[0]:
-            out[f"candidate_payloads/{k}"] = np.stack([np.asarray(p[k]) for p in payloads])
-    else:
-        out["candidate_payloads"] = np.stack([np.asarray(p) for p in payloads])
-    for k, v in ctx.obs.items():
-        out[f"obs/{k}"] = np.asarray(v)
-        out[f"history/{k}"] = np.stack([np.asarray(o[k]) for o in ctx.history])
-    return out

@@ -97,13 +97,16 @@ def instance_hashes(suites: list[str], split: str) -> dict[str, str]:
 
 
 def provenance(
-    cfg: Any,
+    policy: str,
+    split: str,
+    physics: dict[str, str],
     suites: list[str],
     *,
     policies: dict[str, dict[str, Any]] | None = None,
     selectors: dict[str, dict[str, str]] | None = None,
 ) -> dict[str, Any]:
-    """This session's record for a run of ``cfg`` (a ``LeaderboardConfig``: its ``policy`` and ``split``).
+    """This session's record for a board of policy spec ``policy`` on ``split`` of ``suites``, with
+    ``physics`` ({"physics": mode, "from": where}).
 
     ``policies``: suite -> policy fingerprint (``policies.fingerprint``), as far as known now (the workers
     make the policies; ``finish`` adds what their rows carry). ``selectors``: rule -> suite -> sha."""
@@ -111,12 +114,12 @@ def provenance(
         "b2ff": {"version": _version("b2ff"), "git": git_commit()},
         "versions": versions(),
         "machine": dict(machine()),
-        "policy": str(cfg.policy),
+        "policy": str(policy),
         "policies": dict(policies or {}),
         "selectors": dict(selectors or {}),
-        "split": cfg.split,
-        "physics": {"physics": cfg.eval.physics, "from": cfg.eval.physics_from},
-        "instances": instance_hashes(suites, cfg.split),
+        "split": split,
+        "physics": dict(physics),
+        "instances": instance_hashes(suites, split),
         "command": list(sys.argv),
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "rows": None,  # rows this session wrote (None: it did not finish; ``finish`` sets it)

@@ -10,6 +10,7 @@ A coloured bar on top of each frame shows the mode: green = joint (nominal), ora
 from __future__ import annotations
 
 import os
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -17,7 +18,7 @@ import numpy as np
 from b2ff_gym.instances import failure_of
 from b2ff_policy.bank import FamiliarFutureBank
 from b2ff_policy.display import bank_filmstrip
-from b2ff_policy.harness import instance_options, reset_episode
+from b2ff_policy.harness import EvalConfig, instance_options, reset_episode
 from b2ff_policy.policies import make_policy
 from b2ff_policy.protocol import Observation, env_kwargs
 from b2ff_policy.recovery import RecoveryWrapper
@@ -90,13 +91,13 @@ def record_episode(env: Any, wrapper: Any, instance: dict[str, Any], seed: int) 
     }
 
 
-def _filmstrip(env, policy, inst, cfg, done, label, summary, rules, ep, shown_rule, png) -> None:
+def _filmstrip(env, policy, inst, ecfg, done, label, summary, rules, ep, shown_rule, png) -> None:
     """The bank imagined from o_0 (rebuilt: it depends on o_0 only), C_f framed (green: the oracle's
     successful candidates, blue: failing ones), the best bank rule's choice boxed red; below, the frames
     the video's rule reached at each decision point."""
-    obs0, _ = start_episode(env, policy, instance_options(inst), seed=cfg.eval.seed)
-    bank = FamiliarFutureBank.build(policy, obs0, cfg.eval.recovery.bank.size)
-    row = lambda r: done.get((label, inst["id"], r, cfg.eval.seed, 0))  # noqa: E731
+    obs0, _ = start_episode(env, policy, instance_options(inst), seed=ecfg.seed)
+    bank = FamiliarFutureBank.build(policy, obs0, ecfg.recovery.bank.size)
+    row = lambda r: done.get((label, inst["id"], r, ecfg.seed, 0))  # noqa: E731
     anyrow = next((row(r) for r in rules if row(r) and row(r).get("candidate_indices")), None)
     cands = list(anyrow["candidate_indices"]) if anyrow else []
     if cands:
@@ -132,7 +133,10 @@ def _filmstrip(env, policy, inst, cfg, done, label, summary, rules, ep, shown_ru
 
 @single_torch_thread()  # as in the workers: the replays must reproduce their rows
 def write_qualitative(
-    cfg: Any,
+    out_dir: Path,
+    policy_spec: str,
+    ecfg: EvalConfig,
+    per_suite: int,
     suites: list[str],
     labels: dict[str, str],
     insts: dict[str, list[dict]],
@@ -140,19 +144,20 @@ def write_qualitative(
     done: dict,
     summary: dict,
 ) -> list[dict[str, Any]]:
-    """Filmstrip + MP4s for ``cfg.qualitative`` instances per suite; returns their index for the report."""
+    """Filmstrip + MP4s for ``per_suite`` instances per suite of the board in ``out_dir`` (its policy spec, eval
+    config, rows and summary), into ``out_dir/qualitative``; returns their index for the report."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import imageio.v2 as imageio
 
     from b2ff_gym.env import B2FFLiberoEnv
 
-    qdir = cfg.out / "qualitative"
+    qdir = out_dir / "qualitative"
     qdir.mkdir(parents=True, exist_ok=True)
     out: list[dict[str, Any]] = []
     for s in suites:
-        policy = make_policy(cfg.policy, s)
+        policy = make_policy(policy_spec, s)
         oracle = _labelling_rule(rules)
-        oracle_rows = {i["id"]: done.get((labels[s], i["id"], oracle, cfg.eval.seed, 0)) for i in insts[s]}
+        oracle_rows = {i["id"]: done.get((labels[s], i["id"], oracle, ecfg.seed, 0)) for i in insts[s]}
         best = _best_rule(summary, s, rules)
         shown = [r for r in ("no-fix", best) if r is not None and r in rules]
         if not shown:
@@ -164,11 +169,11 @@ def write_qualitative(
             inject=True,
             decision_chunk=policy.chunk_length,
             render_mode="rgb_array",
-            physics=cfg.eval.env_physics(),  # from reset: physics_from=trigger episodes show exact's
+            physics=ecfg.env_physics(),  # from reset: physics_from=trigger episodes show exact's
             **kw,
         )
         try:
-            for inst in _pick_instances(insts[s], oracle_rows, cfg.qualitative):
+            for inst in _pick_instances(insts[s], oracle_rows, per_suite):
                 entry: dict[str, Any] = {
                     "suite": s,
                     "instance": inst["id"],
@@ -179,17 +184,17 @@ def write_qualitative(
                 for r in shown:
                     bound = {"policy": policy, "suite": s}
                     trigger = make_trigger(CONTROLLED, **bound)  # the controlled rows' episodes
-                    rule = make_rule(r, **bound, **rule_options(r, selector=selector_path(cfg.eval.selector, r)))
-                    w = RecoveryWrapper(policy, rule, trigger, cfg.eval.recovery)
-                    ep = record_episode(env, w, inst, cfg.eval.seed)
+                    rule = make_rule(r, **bound, **rule_options(r, selector=selector_path(ecfg.selector, r)))
+                    w = RecoveryWrapper(policy, rule, trigger, ecfg.recovery)
+                    ep = record_episode(env, w, inst, ecfg.seed)
                     mp4 = qdir / f"{inst['id']}_{r}.mp4"
                     imageio.mimsave(mp4, ep["frames"], fps=20, macro_block_size=1)
-                    row = done.get((labels[s], inst["id"], r, cfg.eval.seed, 0))
+                    row = done.get((labels[s], inst["id"], r, ecfg.seed, 0))
                     same = row is not None and row["success"] == ep["success"] and row["sim_steps"] == ep["sim_steps"]
                     entry["videos"].append(
                         {
                             "rule": r,
-                            "mp4": str(mp4.relative_to(cfg.out)),
+                            "mp4": str(mp4.relative_to(out_dir)),
                             "success": ep["success"],
                             "matches_leaderboard": same,
                         }
@@ -198,8 +203,8 @@ def write_qualitative(
                         strip_ep = ep
                 assert strip_ep is not None
                 png = qdir / f"{inst['id']}_bank.png"
-                _filmstrip(env, policy, inst, cfg, done, labels[s], summary, rules, strip_ep, shown[-1], png)
-                entry["filmstrip"] = str(png.relative_to(cfg.out))
+                _filmstrip(env, policy, inst, ecfg, done, labels[s], summary, rules, strip_ep, shown[-1], png)
+                entry["filmstrip"] = str(png.relative_to(out_dir))
                 out.append(entry)
         finally:
             env.close()

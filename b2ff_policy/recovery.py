@@ -60,6 +60,8 @@ class RecoveryConfig:
             raise ValueError(f"release {self.release!r} is not one of {', '.join(RELEASES)}")
         if not self.reach_scale > 0:
             raise ValueError(f"reach_scale must be > 0, got {self.reach_scale}")
+        if self.bank.spacing < 1:
+            raise ValueError(f"bank spacing must be >= 1, got {self.bank.spacing}")
         if self.bank.size < 1 or not self.bank.offsets:
             raise ValueError(f"the bank needs M >= 1 and at least one offset, got {self.bank}")
 
@@ -259,7 +261,8 @@ class RecoveryWrapper:
     def _enter_recovery(self, f: int, obs: Observation) -> None:
         bank = self.record.bank
         t0 = time.perf_counter()
-        cands = bank.candidates(f, self.config.bank.offsets) if self.rule.uses_bank and bank is not None else []
+        b = self.config.bank
+        cands = bank.candidates(f, b.offsets, b.spacing) if self.rule.uses_bank and bank is not None else []
         ctx = RecoveryContext(self.policy, f, obs, list(self.history), cands, self.rng)
         sel = self.rule.select(ctx)
         self.fired = True

@@ -1,4 +1,4 @@
-"""The leaderboard (paper Sec. 4.2): the same as ``b2ff leaderboard`` (see ``b2ff_policy/leaderboard.py``).
+"""The leaderboard (paper Sec. 4.2): the same as ``b2ff leaderboard`` (see ``b2ff_policy/leaderboard/``).
 
 python benchmarks/leaderboard.py                       # quick: 12 Object test instances
 python benchmarks/leaderboard.py --n 0 --out runs/leaderboard_full

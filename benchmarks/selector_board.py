@@ -48,9 +48,11 @@ def _mcnemar(done, label_of, suites, insts, a, b, seed=0):
 
 def main(args: Args) -> None:
     from b2ff_gym.jobs import load_done
+    from b2ff_policy import board_render
     from b2ff_policy.board import report
     from b2ff_policy.harness import EvalConfig
     from b2ff_policy.leaderboard import LeaderboardConfig
+    from b2ff_policy.leaderboard.run import config_record
     from b2ff_policy.rules import is_deployable
     from b2ff_policy.runs import row_key
     from b2ff_policy.selector.evaluate import offline_rows, summarize
@@ -82,7 +84,8 @@ def main(args: Args) -> None:
     }
     args.out.mkdir(parents=True, exist_ok=True)
     cfg = LeaderboardConfig(out=args.out, split="test", eval=EvalConfig(rules=tuple(rules)))
-    sm = report(cfg, suites, label_of, insts, tuple(rules), done)
+    sm = report(suites, label_of, insts, tuple(rules), done, config=config_record(cfg), title="`test` split, seed 0")
+    board_render.write(args.out, sm)
     rated = {s: [i["id"] for i in insts[s] if i["id"] not in set(sm["uninjected"][s])] for s in suites}
     avg = {r: sm["cells"][r]["avg"]["rate"] for r in rules}
     others = [r for r in rules if is_deployable(r) and r not in ("b2ff", "no-fix")]

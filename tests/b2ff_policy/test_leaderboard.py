@@ -8,6 +8,7 @@ import math
 
 import pytest
 
+from b2ff_policy import board_render
 from b2ff_policy.board import report
 from b2ff_policy.harness import EvalConfig
 from b2ff_policy.leaderboard import LeaderboardConfig, balanced, per_suite_n
@@ -70,7 +71,7 @@ def test_report_counts_pairs_and_writes_every_file(tmp_path):
             if rule == ORACLE:
                 row["candidate_sim_steps"] = [100, 100]
             done[("ck", inst["id"], rule, 0, 0)] = row
-    sm = report(cfg, ["Object"], {"Object": "ck"}, insts, ("no-fix", "fixed-current", ORACLE), done)
+    sm = _report(cfg, ["Object"], {"Object": "ck"}, insts, ("no-fix", "fixed-current", ORACLE), done)
     c = sm["cells"]["fixed-current"]
     assert (c["Object/all"]["k"], c["Object/all"]["n"]) == (5, 6) and c["Object/object_xy"]["k"] == 1
     t = sm["mcnemar_vs_no_fix"]["fixed-current"]["Object"]
@@ -104,7 +105,7 @@ def test_uninjected_instances_leave_the_rates_and_the_pairs(tmp_path):
                 "injected": injected[i],
                 "sim_steps": 100,
             }
-    sm = report(cfg, ["Object"], {"Object": "ck"}, insts, ("no-fix", "fixed-current"), done)
+    sm = _report(cfg, ["Object"], {"Object": "ck"}, insts, ("no-fix", "fixed-current"), done)
     assert sm["uninjected"] == {"Object": ["x-2", "x-5"]} and sm["rated_instances"] == {"Object": 4}
     c = sm["cells"]["fixed-current"]["Object/all"]
     assert (c["k"], c["n"]) == (2, 4)  # x-5 succeeded but is not counted: nothing was injected there
@@ -120,7 +121,7 @@ def test_report_says_when_a_suite_ran_unbranched(tmp_path):
     insts = {"Object": [_inst(0, "gripper_xy")]}
     why = "unbranched: the policy does not declare deterministic = True; every rule ran from reset"
     row = {"instance": "x-0", "rule": "no-fix", "type": "gripper_xy", "success": True, "injected": True}
-    sm = report(
+    sm = _report(
         cfg,
         ["Object"],
         {"Object": "p"},
@@ -134,7 +135,7 @@ def test_report_says_when_a_suite_ran_unbranched(tmp_path):
 
 def test_online_rows_sit_beside_the_controlled_ones_and_pair_with_no_fix(tmp_path):
     """``--trigger online``: every rule also as ``rule@online``, paired against the controlled no-fix."""
-    from b2ff_policy.leaderboard import _by_trigger
+    from b2ff_policy.leaderboard.worker import by_trigger
     from b2ff_policy.triggers import parse_rule_label, rule_label
 
     assert rule_label("b2ff", "controlled") == "b2ff" and rule_label("b2ff", "online") == "b2ff@online"
@@ -142,7 +143,7 @@ def test_online_rows_sit_beside_the_controlled_ones_and_pair_with_no_fix(tmp_pat
         "oracle",
         "controlled",
     )
-    assert _by_trigger(("no-fix", "b2ff", "no-fix@online", "b2ff@online")) == {
+    assert by_trigger(("no-fix", "b2ff", "no-fix@online", "b2ff@online")) == {
         "controlled": ("no-fix", "b2ff"),
         "online": ("no-fix", "b2ff"),
     }
@@ -155,7 +156,7 @@ def test_online_rows_sit_beside_the_controlled_ones_and_pair_with_no_fix(tmp_pat
         for inst, ok in zip(insts["Object"], oks, strict=True):
             row = {"instance": inst["id"], "rule": rule, "type": "gripper_xy", "success": ok, "injected": True}
             done[("ck", inst["id"], rule, 0, 0)] = row | {"sim_steps": 10}
-    sm = report(cfg, ["Object"], {"Object": "ck"}, insts, tuple(outcome), done)
+    sm = _report(cfg, ["Object"], {"Object": "ck"}, insts, tuple(outcome), done)
     t = sm["mcnemar_vs_no_fix"]["fixed-current@online"]["Object"]
     assert (t["rule_only"], t["no_fix_only"]) == (1, 1)
     assert "| fixed-current@online | 50.0" in (tmp_path / "leaderboard.md").read_text()
@@ -175,7 +176,7 @@ def test_standard_instances_are_rated_without_an_injection(tmp_path):
         | {"injected": False, "sim_steps": 5}
         for i, ok in zip(std[:3], (True, True, False), strict=True)
     }
-    sm = report(cfg, ["Object"], {"Object": "ck"}, insts, ("no-fix",), done)
+    sm = _report(cfg, ["Object"], {"Object": "ck"}, insts, ("no-fix",), done)
     assert sm["uninjected"] == {"Object": []} and sm["cells"]["no-fix"]["Object/all"]["k"] == 2
 
 
@@ -229,20 +230,20 @@ def test_real_short_leaderboard_run_and_resume(tmp_path):
 
 
 def test_resuming_into_rows_without_a_fingerprint_is_refused(tmp_path):
-    from b2ff_policy.leaderboard import _check_fingerprint
-    from b2ff_policy.policies import make_policy
+    from b2ff_policy.leaderboard.resume import check_fingerprint
+    from b2ff_policy.policies import fingerprint, make_policy
 
     done = {("reference", "i0", "no-fix", 0): {"instance": "i0", "rule": "no-fix"}}  # no policy_sha
     made = []
 
-    def policy_of(s):
+    def sha(s):
         made.append(s)
-        return make_policy("reference", s)
+        return fingerprint(make_policy("reference", s))["sha"]
 
     with pytest.raises(ValueError, match="without a fingerprint"):
-        _check_fingerprint(done, policy_of, "Object", "reference", {"i0"}, tmp_path / "e.jsonl")
-    _check_fingerprint(done, policy_of, "Object", "reference", {"other"}, tmp_path / "e.jsonl")
-    assert made == []  # no rows of these instances: the policy is not even made
+        check_fingerprint(done, "Object", "reference", {"i0"}, tmp_path / "e.jsonl", lambda: sha("Object"))
+    check_fingerprint(done, "Object", "reference", {"other"}, tmp_path / "e.jsonl", lambda: sha("Object"))
+    assert made == []  # no rows of these instances: the policy is not even made or fingerprinted
 
 
 def test_collect_labels_needs_the_no_fix_and_oracle_rules(tmp_path):
@@ -257,7 +258,7 @@ def test_collect_labels_needs_the_no_fix_and_oracle_rules(tmp_path):
 
 
 def test_b2ff_is_left_out_with_a_note_without_a_matching_selector_and_an_error_when_asked_for(tmp_path):
-    from b2ff_policy.leaderboard import _with_selector
+    from b2ff_policy.leaderboard.context import with_selectors
     from b2ff_policy.policies import make_policy
     from b2ff_policy.rules import RULES
 
@@ -267,10 +268,17 @@ def test_b2ff_is_left_out_with_a_note_without_a_matching_selector_and_an_error_w
     def policy_of(s):
         return make_policy(spec, s)
 
-    rules, notes = _with_selector(cfg, policy_of, ["Object"], tuple(RULES))
+    rules, notes, found = with_selectors(cfg, policy_of, ["Object"], tuple(RULES))
     assert rules == tuple(r for r in RULES if r not in ("b2ff", "b2ff-abstain"))
     assert len(notes) == 2 and notes[0].startswith("rule 'b2ff' left out:")
-    assert notes[1].startswith("rule 'b2ff-abstain' left out:")
+    assert notes[1].startswith("rule 'b2ff-abstain' left out:") and found == {}
     asked = LeaderboardConfig(out=tmp_path, eval=EvalConfig(rules=("no-fix", "b2ff")))
     with pytest.raises(ValueError, match="rule 'b2ff'"):
-        _with_selector(asked, policy_of, ["Object"], ("no-fix", "b2ff"))
+        with_selectors(asked, policy_of, ["Object"], ("no-fix", "b2ff"))
+
+
+def _report(cfg, suites, labels, insts, rules, done, **kw):
+    """``board.report`` on a config's fields, written into its ``out`` as the leaderboard does."""
+    sm = report(suites, labels, insts, rules, done, seed=cfg.eval.seed, draws=cfg.eval.draws, **kw)
+    board_render.write(cfg.out, sm)
+    return sm

@@ -360,6 +360,6 @@ def test_calibration_rollouts_start_from_sampled_placements_only(monkeypatch, tm
     assert seen == [{"task_id": 3, "placement_seed": collect.CALIBRATION_SEED_BASE + r} for r in range(3)]
     assert all(len(r["states"]) == len(r["chunks"]) + 1 for r in rows)
     from b2ff_gym.demos import PLACEMENT_SEED_BASE
-    from b2ff_policy.reference.dagger import TAKEOVER_SEED_BASE
+    from b2ff_policy.reference.takeovers import TAKEOVER_SEED_BASE
 
     assert collect.CALIBRATION_SEED_BASE > TAKEOVER_SEED_BASE + 10_000 > PLACEMENT_SEED_BASE + 10_000  # disjoint seeds

@@ -49,7 +49,7 @@ def _fake_worker(job) -> list[dict]:
 
 @pytest.fixture
 def board(tmp_path, monkeypatch):
-    monkeypatch.setattr(leaderboard, "_worker", _fake_worker)  # one worker runs in-process
+    monkeypatch.setattr(leaderboard.run, "worker", _fake_worker)  # one worker runs in-process
     return LeaderboardConfig(
         suites=("Object",),
         policy=SPEC,
@@ -120,7 +120,7 @@ def test_resume_under_another_mujoco_is_refused_unless_allowed_and_then_recorded
     assert "differ in mujoco" in (board.out / "leaderboard.md").read_text()  # the board says it is mixed
     _drop_rows(board, 2)
     monkeypatch.undo()  # the first session's mujoco again: the directory is mixed, so still refused
-    monkeypatch.setattr(leaderboard, "_worker", _fake_worker)
+    monkeypatch.setattr(leaderboard.run, "worker", _fake_worker)
     with pytest.raises(ValueError, match="--allow-mixed"):
         run_leaderboard(board)
 
@@ -135,7 +135,8 @@ def test_resume_with_another_policy_is_refused(board):
 
 
 def test_check_resume_names_a_changed_fingerprint_and_instance_file(board):
-    new = provenance.provenance(board, ["Object"], policies={"Object": {"sha": "a" * 16}})
+    physics = {"physics": "exact", "from": "start"}
+    new = provenance.provenance(board.policy, board.split, physics, ["Object"], policies={"Object": {"sha": "a" * 16}})
     doc = provenance.check_resume(None, new, allow_mixed=False)
     assert doc["schema"] == provenance.PROVENANCE_SCHEMA and doc["runs"] == [new]
     later = {**new, "policies": {"Object": {"sha": "b" * 16}}, "instances": {"object_test.jsonl": "c"}}
@@ -161,7 +162,7 @@ def test_resume_under_another_physics_is_refused_even_when_mixing_is_allowed(boa
     doc = provenance.read(board.out)
     assert [r["physics"] for r in doc["runs"]] == [{"physics": "exact", "from": "start"}] * 2
     # a session from before the field is exact's; another mode is a difference check_resume names
-    now = provenance.provenance(LeaderboardConfig(**{**board.__dict__, "eval": split}), ["Object"])
+    now = provenance.provenance(board.policy, board.split, {"physics": "split", "from": "start"}, ["Object"])
     old = {**doc, "runs": [{k: v for k, v in r.items() if k != "physics"} for r in doc["runs"]]}
     with pytest.raises(ValueError, match="physics: exact from start there, split from start now"):
         provenance.check_resume(old, now, allow_mixed=False)

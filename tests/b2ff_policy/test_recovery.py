@@ -56,6 +56,20 @@ def test_bank_build_tail_extension_and_dropped_indices():
         bank[0]
 
 
+def test_bank_spacing_places_candidates_s_milestones_apart_and_keeps_their_offsets():
+    p = FakeForesightPolicy(noise=0.0)
+    p.reset("x", seed=0)
+    bank = FamiliarFutureBank.build(p, fake_obs(0), 12)
+    c = bank.candidates(5, (-1, 0, 1, 2, 4), spacing=3)  # indices 2, 5, 8, 11, 17: the last one extended
+    assert [x.offset for x in c] == [-1, 0, 1, 2, 4] and [x.index for x in c] == [2, 5, 8, 11, 17]
+    np.testing.assert_allclose(c[-1].milestone.payload, bank.origin.payload + 17 * p.step, atol=1e-5)
+    assert [x.index for x in bank.candidates(2, (-1, 0, 1), spacing=3)] == [2, 5]  # 2 - 3 < 1: dropped
+    with pytest.raises(ValueError, match="spacing"):
+        bank.candidates(5, (0,), spacing=0)
+    with pytest.raises(ValueError, match="spacing"):
+        RecoveryConfig(bank=BankConfig(spacing=0)).validate()
+
+
 class FakeEnvInfo:
     """Decision-point infos of an episode whose failure is injected inside chunk ``inject_chunk``."""
 

@@ -436,15 +436,16 @@ def test_b2ff_serve_command_serves_a_policy_spec(tmp_path):
 
 
 def test_the_leaderboard_runs_an_actions_only_policy_on_no_fix_and_says_so():
-    from b2ff_policy.leaderboard import LeaderboardConfig, _with_selector
+    from b2ff_policy.leaderboard import LeaderboardConfig
+    from b2ff_policy.leaderboard.context import with_selectors
     from b2ff_policy.rules import RULES
 
     cfg = LeaderboardConfig(policy="openpi,uri=ws://x:1", suites=("Goal",))
-    rules, notes = _with_selector(cfg, lambda s: ActionsOnly(), ["Goal"], tuple(RULES))
+    rules, notes, _ = with_selectors(cfg, lambda s: ActionsOnly(), ["Goal"], tuple(RULES))
     assert rules == ("no-fix",) and "actions-only" in notes[0]
     named = dataclasses.replace(cfg, eval=EvalConfig(rules=("no-fix", "b2ff")))
     with pytest.raises(ValueError, match="cannot run b2ff; it can run no-fix"):
-        _with_selector(named, lambda s: ActionsOnly(), ["Goal"], ("no-fix", "b2ff"))
+        with_selectors(named, lambda s: ActionsOnly(), ["Goal"], ("no-fix", "b2ff"))
 
 
 def test_a_plain_infer_without_a_suite_on_several_suites_names_infer_suite():

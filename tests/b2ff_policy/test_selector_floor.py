@@ -307,6 +307,8 @@ def test_rows_carry_the_selector_and_a_resume_with_another_is_refused(tmp_path, 
 
     from b2ff_policy import leaderboard
     from b2ff_policy.harness import EvalConfig, run_instance
+    from b2ff_policy.leaderboard.context import with_selectors
+    from b2ff_policy.leaderboard.resume import check_selectors
     from b2ff_policy.selector import rule as rule_mod
 
     a, b = _shipped_like(tmp_path, 0.0), _shipped_like(tmp_path, 10.0)
@@ -320,12 +322,16 @@ def test_rows_carry_the_selector_and_a_resume_with_another_is_refused(tmp_path, 
     assert by["b2ff-abstain"]["selector_sha"] == rule_mod.selector_sha(a) != rule_mod.selector_sha(b)
     assert "selector_sha" not in by["no-fix"]
     done = {("fake", r["instance"], r["rule"], 0, 0): r for r in rows}
-    cfg = leaderboard.LeaderboardConfig(out=tmp_path, eval=EvalConfig(selector=str(a)))
     monkeypatch.setattr(rule_mod, "selector_mismatch", lambda *a, **k: None)
-    leaderboard._check_selectors(done, ("no-fix", "b2ff-abstain"), lambda s: None, cfg, ["Fake"])  # same: fine
-    other = dataclasses.replace(cfg, eval=EvalConfig(selector=str(b)))
+
+    def shas(selector):  # the selector a board of this --selector finds, hashed as its run context does
+        cfg = leaderboard.LeaderboardConfig(out=tmp_path, eval=EvalConfig(selector=str(selector)))
+        _, _, found = with_selectors(cfg, lambda s: DeterministicFake(), ["Fake"], ("no-fix", "b2ff-abstain"))
+        return {r: {s: rule_mod.selector_sha(d) for s, d in by.items()} for r, by in found.items()}
+
+    check_selectors(done, shas(a), tmp_path / "episodes.jsonl")  # the same selector: fine
     with pytest.raises(ValueError, match="of another selector"):
-        leaderboard._check_selectors(done, ("no-fix", "b2ff-abstain"), lambda s: None, other, ["Fake"])
+        check_selectors(done, shas(b), tmp_path / "episodes.jsonl")
 
 
 def test_a_group_thinned_to_its_first_draws_has_their_rates():

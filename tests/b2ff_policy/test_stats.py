@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from b2ff_policy import stats
+from b2ff_policy import board_render, stats
 from b2ff_policy.board import report
 from b2ff_policy.harness import EvalConfig
 from b2ff_policy.leaderboard import LeaderboardConfig
@@ -79,7 +79,9 @@ def test_the_board_over_draws_pairs_instances_and_reports_the_ceiling(tmp_path):
 
     cfg = LeaderboardConfig(out=tmp_path, suites=("Object",), eval=EvalConfig(draws=k), oracle_draws=True)
     insts = {"Object": [{"id": f"x-{i}", "failure": {"type": "object_xy"}} for i in range(n)]}
-    sm = report(cfg, ["Object"], {"Object": "ck"}, insts, ("no-fix", "fixed-current", "oracle"), _rows(n, k, outcome))
+    rules = ("no-fix", "fixed-current", "oracle")
+    sm = report(["Object"], {"Object": "ck"}, insts, rules, _rows(n, k, outcome), seed=cfg.eval.seed, draws=k)
+    board_render.write(cfg.out, sm)
     assert sm["cells"]["no-fix"]["Object/all"]["rate"] == 1.0  # draw 0 alone: no-fix always succeeds
     assert sm["over_draws"]["no-fix"]["Object"]["rate"] == pytest.approx(0.25)
     assert sm["over_draws"]["fixed-current"]["Object"]["rate"] == pytest.approx(0.5)

@@ -52,8 +52,8 @@ def test_concat_demos_keeps_every_sample_inside_its_own_demo():
 
 def test_takeover_from_a_policy_state_is_a_demo_the_trainer_reads(tmp_path):
     """One real Object rollout of the shipped policy; the expert takes over mid-episode and finishes."""
-    from b2ff_policy.reference.dagger import TakeoverConfig, collect_takeovers
     from b2ff_policy.reference.data import load_suite_demos
+    from b2ff_policy.reference.takeovers import TakeoverConfig, collect_takeovers
 
     cfg = TakeoverConfig(
         suite="Object", tasks=(2,), rollouts=1, takeovers=1, from_successes=True, workers=1, out=tmp_path
@@ -114,21 +114,21 @@ def test_dagger_rounds_chain_train_and_takeovers_and_resume(tmp_path, capsys):
 
     from b2ff_policy.reference.dagger import DaggerConfig, run_dagger
     from b2ff_policy.reference.policy import checkpoint_fingerprint
+    from b2ff_policy.reference.train import TrainConfig
 
     (tmp_path / "demos").mkdir()
     _fake_suite_file(tmp_path / "demos" / "Object.hdf5", demos=2)
     cfg = DaggerConfig(
         suite="Object",
-        demos=tmp_path / "demos",
         rounds=1,
         tasks=("1",),
         rollouts=(1,),
         takeovers=3,
         expert_extra_steps=300,
         extra_share=(0.5,),
-        preset="debug",
         workers=1,
         out=tmp_path / "dagger",
+        train=TrainConfig(demos=tmp_path / "demos", preset="debug"),
     )
     final = run_dagger(cfg)
     root = tmp_path / "dagger" / "Object"
@@ -156,9 +156,13 @@ def test_dagger_rounds_chain_train_and_takeovers_and_resume(tmp_path, capsys):
     with pytest.raises(ValueError, match="other settings"):
         run_dagger(dataclasses.replace(cfg, extra_share=(0.25,)))
     with pytest.raises(ValueError, match="other settings"):  # the action-head settings reach every round
-        run_dagger(dataclasses.replace(cfg, hindsight_k=3))
+        run_dagger(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, hindsight_k=3)))
     with pytest.raises(ValueError, match="comma-separated"):
         run_dagger(dataclasses.replace(cfg, rounds=2, tasks=("1", "x")))
+    with pytest.raises(ValueError, match="per round"):  # the rounds set these themselves
+        run_dagger(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, extra_share=0.1)))
+    with pytest.raises(ValueError, match="set --suite only"):
+        run_dagger(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, suite="Goal")))
 
 
 @pytest.mark.parametrize("failed", [0, 2])
@@ -181,7 +185,8 @@ def test_dagger_round_without_takeover_demos_stops_or_says_why(tmp_path, monkeyp
         return cfg.out / "Object.hdf5"
 
     monkeypatch.setattr(dagger, "collect_takeovers", no_demos)
-    cfg = dagger.DaggerConfig(suite="Object", demos=tmp_path, start=start, rounds=2, preset="debug", out=tmp_path / "d")
+    train = TrainConfig(demos=tmp_path, preset="debug")
+    cfg = dagger.DaggerConfig(suite="Object", start=start, rounds=2, out=tmp_path / "d", train=train)
     if failed:
         with pytest.raises(RuntimeError, match="finished none of its takeovers from 2 failed rollouts"):
             dagger.run_dagger(cfg)
