@@ -39,11 +39,15 @@ from b2ff_gym.instances import load_instances  # noqa: E402
 from b2ff_gym.suites import SUITES  # noqa: E402
 
 __version__ = "0.1.0"
-__all__ = ["ENV_IDS", "FAILURE_BINS", "FAILURE_TYPES", "SUITES", "env_id", "load_instances"]
+__all__ = ["ENV_IDS", "FAILURE_BINS", "FAILURE_TYPES", "RECOVER_IDS", "SUITES", "env_id", "load_instances"]
 
 
 def env_id(suite: str, inject: bool) -> str:
     return f"B2FFLibero-{suite}{'-Inject' if inject else ''}-v0"
+
+
+def recover_id(suite: str) -> str:
+    return f"B2FFLibero-{suite}-Recover-v0"
 
 
 # The one registration place: every suite, with and without injection. The episode limit is the
@@ -63,3 +67,18 @@ for _suite in SUITES.values():
                 kwargs={"suite": _suite.name, "inject": _inject, "horizon": _suite.max_episode_steps},
                 disable_env_checker=True,
             )
+
+# The RL recovery envs: episodes start at a failure's recovery entry under a frozen base policy (the method
+# side owns the policy and the entry cache, so the entry point is b2ff_policy's, named as text: importing
+# b2ff_gym still imports no b2ff_policy and no torch; gym.make of these ids does).
+RECOVER_IDS: list[str] = []
+for _suite in SUITES.values():
+    _id = recover_id(_suite.name)
+    RECOVER_IDS.append(_id)
+    if _id not in registry:
+        register(
+            id=_id,
+            entry_point="b2ff_policy.rl.recover:RecoverEnv",
+            kwargs={"suite": _suite.name},
+            disable_env_checker=True,
+        )

@@ -391,21 +391,71 @@ def _branched(
         if shared is not None:
             pre, fresh = shared, False
         else:
-            hit = entries.get(instance, d, config.physics) if entries is not None else None
-            if hit is not None:
-                pre, fresh = _cached_prefix(env, policy, instance, config, bound, d, hit), False
-                if hit.shared:
-                    shared = pre
-            else:
-                pre, fresh = _prefix(env, policy, instance, config, bound, d), True
-                reusable = d.noise is not None and not d.noise.used
-                if reusable:
-                    shared = pre  # no draw perturbs this prefix: every draw starts from its snapshot
-                if entries is not None and (reusable or d.noise is None or d.noise.start == "start"):
-                    entry = Entry(pre.snap, pre.ep, wrapper_state(pre.w0), pre.new_sim_steps, pre.seconds, reusable)
-                    entries.put(instance, d, entry)
+            pre, fresh, every = _draw_prefix(env, policy, instance, config, bound, d, entries)
+            if every:
+                shared = pre  # no draw perturbs this prefix: every draw starts from its snapshot
         rows += _draw_rows(env, instance, config, rules, want_context, d, pre, fresh, cache)
     return rows
+
+
+def _draw_prefix(
+    env: Any, policy: ForesightPolicy, instance: dict, config: EvalConfig, bound: dict, d: _Draw, entries: Any
+) -> tuple[_Prefix, bool, bool]:
+    """(prefix, fresh, shared): draw ``d``'s prefix from the recovery-entry cache, or run (and stored there);
+    ``shared``: every draw of the instance starts from it."""
+    hit = entries.get(instance, d, config.physics) if entries is not None else None
+    if hit is not None:
+        return _cached_prefix(env, policy, instance, config, bound, d, hit), False, hit.shared
+    pre = _prefix(env, policy, instance, config, bound, d)
+    reusable = d.noise is not None and not d.noise.used
+    if entries is not None and (reusable or d.noise is None or d.noise.start == "start"):
+        entry = Entry(pre.snap, pre.ep, wrapper_state(pre.w0), pre.new_sim_steps, pre.seconds, reusable)
+        entries.put(instance, d, entry)
+    return pre, True, reusable
+
+
+@dataclasses.dataclass
+class RecoveryEntry:
+    """An instance's recovery entry in one draw (App. B.1): the env restored to the decision point where the
+    controlled trigger fires, o_f and the env's info there, and a no-fix wrapper that continues from it."""
+
+    wrapper: RecoveryWrapper  # the prefix's wrapper forked with no-fix: its next ``step`` enters recovery
+    obs: Observation
+    info: dict[str, Any]
+    noise: ActionNoise | None  # the draw's action noise (None: draw 0, or seed draws)
+    new_sim_steps: int  # the prefix's sim steps run here (0: from the cache)
+    cached: bool
+
+
+def recovery_entry(
+    env: Any, policy: ForesightPolicy, instance: dict[str, Any], config: EvalConfig, draw: int = 0
+) -> RecoveryEntry | None:
+    """Draw ``draw`` of ``instance`` at its recovery entry, as every branched rule of a board starts (from
+    ``config.entry_cache`` where it holds the entry, else run and stored there); None when the episode ended
+    before the trigger fired (the failure was not injected under the policy). ``env`` is left restored there."""
+    bound = {"policy": policy, "suite": instance.get("suite")}
+    branched, why = branching_mode(policy, env, config.branching)
+    if not branched:
+        raise ValueError(f"a recovery entry needs a branched run ({why})")
+    d = _Draw.of(draw, instance, config, capabilities(policy).deterministic)
+    use_cache = config.entry_cache and cacheable(config) is None
+    entries = EntryCache(config.entry_cache, policy, config, env) if use_cache else None
+    pre, fresh, _ = _draw_prefix(env, policy, instance, config, bound, d, entries)
+    if pre.snap is None:
+        return None
+    find_snapshotable(env).restore(pre.snap)
+    w = pre.w0.fork(NoFix())
+    obs, info = copy.deepcopy(pre.ep.obs), copy.deepcopy(pre.ep.info)
+    return RecoveryEntry(w, obs, info, d.noise, pre.new_sim_steps if fresh else 0, pre.cached)
+
+
+def recovery_row(
+    instance: dict[str, Any], rule: str, seed: int, ep: Episode, w: RecoveryWrapper, draw: int = 0, **extra: Any
+) -> dict[str, Any]:
+    """A board row (``episodes.jsonl``'s fields) for an episode run from a recovery entry by other code (the
+    RL recovery envs)."""
+    run = _Run(ep.success, ep.sim_steps, ep.new_sim_steps, ep.info, w, ep.error, 0.0)
+    return _row(instance, rule, seed, run, draw, branched=True, **extra)
 
 
 @dataclasses.dataclass

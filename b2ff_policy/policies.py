@@ -52,6 +52,9 @@ POLICIES: dict[str, Any] = {
     "openpi": "b2ff_policy.remote.openpi:make_openpi",
     # the toy image-reading foresight VLA of README "Bring your own VLA" (numpy only; solves nothing)
     "image-example": "b2ff_policy.examples.image_policy:make_policy",
+    # a base policy plus an RL residual once recovery starts (b2ff train-residual): residual,checkpoint=DIR;
+    # the controls residual,base=reference,kind=zero | kind=random
+    "residual": "b2ff_policy.rl.residual:make_residual",
 }
 
 

@@ -138,6 +138,16 @@ class ReportsExecution(Protocol):
 
 
 @runtime_checkable
+class ActsInRecovery(Protocol):
+    """A ``Policy`` that acts otherwise once recovery has started: after the trigger fired, the
+    ``RecoveryWrapper`` asks ``predict_recovering`` instead of ``predict`` for its joint-mode chunks (e.g. the
+    residual RL baseline, ``b2ff_policy.rl.residual``). The wrapper's state says when, so such a policy stays
+    stateless and forks like any other."""
+
+    def predict_recovering(self, obs: Observation) -> tuple[Milestone, ActionChunk]: ...
+
+
+@runtime_checkable
 class ActionPolicy(Protocol):
     """An *actions-only* policy (a plain VLA, e.g. one behind an openpi server): ``predict`` gives a chunk
     and no usable milestone (``None``). It runs the ``-Inject-`` benchmark under ``no-fix`` (and the other

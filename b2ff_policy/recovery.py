@@ -27,6 +27,7 @@ from b2ff_policy.bank import BankConfig, FamiliarFutureBank
 from b2ff_policy.protocol import (
     ActionChunk,
     ActionPolicy,
+    ActsInRecovery,
     ForesightPolicy,
     Observation,
     TaskInfo,
@@ -199,6 +200,9 @@ class RecoveryWrapper:
             self._milestone_index = v.index
             self.r -= 1
             self.record.modes.append("action-only")
+        elif self.fired and isinstance(self.policy, ActsInRecovery):  # a policy of its own in recovery
+            _, a = self.policy.predict_recovering(obs)
+            self.record.modes.append("joint")
         else:
             _, a = self.policy.predict(obs)
             self.record.modes.append("joint")
