@@ -18,6 +18,7 @@ from b2ff_policy.reference.dagger import DaggerConfig
 from b2ff_policy.reference.takeovers import TakeoverConfig
 from b2ff_policy.reference.train import TrainConfig
 from b2ff_policy.remote.server import ServeConfig
+from b2ff_policy.rl.train import ResidualTrainConfig
 from b2ff_policy.selector.cv import SelectConfig
 from b2ff_policy.selector.labels import LabelsConfig
 from b2ff_policy.selector.train import SelectorTrainConfig
@@ -34,6 +35,7 @@ COMMANDS: dict[str, Command] = {
     "train-selector": (SelectorTrainConfig, "b2ff_policy.selector.train:train_selector"),
     "select-selector": (SelectConfig, "b2ff_policy.selector.cv:select_selector"),
     "calibrate-trigger": (CalibrateTriggerConfig, "b2ff_policy.online.collect:calibrate_trigger"),
+    "train-residual": (ResidualTrainConfig, "b2ff_policy.rl.train:train_residual"),
     "serve": (ServeConfig, "b2ff_policy.remote.server:serve"),
     "trace-summary": (TraceSummaryConfig, "b2ff_policy.trace:trace_summary"),
 }

@@ -19,7 +19,9 @@ recovery happens; the agent adds one residual per chunk to the base policy's chu
   ``shaping * (gamma * Phi(s') - Phi(s))``, Phi(s) = -min(|encode(o) - encode(v)|, 10) with v the base's
   milestone at o (a foresight base; off by default). Ng et al. 1999: it leaves the optimal policy unchanged.
 - The episode ends at success (terminated) or at the instance's remaining horizon (truncated); the last
-  ``info["row"]`` holds the board row's fields (``harness.recovery_row``, rule ``residual``).
+  ``info["row"]`` holds the board row's fields (``harness.recovery_row``, rule ``residual``). Each step's
+  ``info["budget_sim_steps"]``: the sim steps it ran, plus, on an episode's first step, its prefix's the first
+  time this env met that (instance, draw) (what collecting the entry cost, cached or not).
 """
 
 from __future__ import annotations
@@ -85,6 +87,8 @@ class RecoverEnv(gym.Env):
             raise ValueError(f"no recoverable instances of {suite} {split}")
         self.draws = tuple(int(j) for j in draws)
         self.uninjected: list[str] = []  # instances whose failure the base policy never met
+        self._prefixes: set[tuple[str, int]] = set()  # (instance, draw) prefixes already counted in the budget
+        self._pending = 0  # a new prefix's sim steps, counted in the next step's ``budget_sim_steps``
         self.foresight = is_foresight(self.policy)
         self.action_space = spaces.Box(-1.0, 1.0, (RESIDUAL_DIM,), np.float32)
         dim = self._obs_dim()
@@ -111,6 +115,9 @@ class RecoverEnv(gym.Env):
         self._entry, self._inst, self._draw = entry, inst, draw
         self._obs, self._info = entry.obs, entry.info
         self._chunks, self._start = 0, int(entry.info.get("episode_sim_steps", 0))
+        if (inst["id"], draw) not in self._prefixes:  # what the prefix cost, run here or read from the cache
+            self._prefixes.add((inst["id"], draw))
+            self._pending = self._start
         self._next = self._base_chunk()
         info = {"instance": inst["id"], "draw": draw, "recovery_entry": entry.info.get("recovery_entry")}
         info["step"] = self._start
@@ -127,15 +134,20 @@ class RecoverEnv(gym.Env):
         chunk = apply_residual(base, r, self.scale)
         if self._entry.noise is not None:
             chunk = self._entry.noise(chunk, self._info)
+        before = int(self._info.get("episode_sim_steps", 0))
         obs, _, term, trunc, info = self.env.step(chunk)
         self._entry.wrapper.executed(chunk, obs, info)
+        spent, self._pending = self._pending + int(info.get("episode_sim_steps", 0)) - before, 0
         self._obs, self._info = obs, info
         self._chunks += 1
         if term or trunc:
-            return self._end(bool(term), None, -phi0 * self.shaping if self.shaping else 0.0, truncated=not term)
+            out = self._end(bool(term), None, -phi0 * self.shaping if self.shaping else 0.0, truncated=not term)
+            out[-1]["budget_sim_steps"] = spent
+            return out
         self._next = self._base_chunk()
         shaped = self.shaping * (self.gamma * self._phi(self._next[1]) - phi0) if self.shaping else 0.0
-        return self._observation(), float(shaped), False, False, {"step": int(info.get("episode_sim_steps", 0))}
+        step = int(info.get("episode_sim_steps", 0))
+        return self._observation(), float(shaped), False, False, {"step": step, "budget_sim_steps": spent}
 
     # ------------------------------------------------------------------ internals
     def _pick(self, fixed: str | None, want: dict[str, Any]) -> dict[str, Any]:

@@ -183,6 +183,42 @@ def test_a_short_sac_learn_exports_an_actor_that_the_policy_loads_without_sb3(tm
         )(np.zeros(3))
 
 
+def test_a_saved_sac_state_loads_back_weights_moments_buffer_and_counters(tmp_path):
+    import torch
+    from stable_baselines3 import SAC
+
+    from b2ff_policy.rl import state
+
+    small = {"learning_starts": 8, "batch_size": 8, "buffer_size": 100, "policy_kwargs": {"net_arch": [8]}}
+    model = SAC("MlpPolicy", _recover(), seed=0, **small)
+    model.learn(20)
+    meta = {"config": {"x": 1}, "budget": 5}
+    state.save(model, tmp_path / "s", meta, {"sim_steps": 7}, [{"env_steps": 0}])
+    fresh = SAC("MlpPolicy", _recover(), seed=1, **small)
+    counters, curve = state.load(fresh, tmp_path / "s", meta)
+    assert counters == {"sim_steps": 7} and curve == [{"env_steps": 0}] and fresh.num_timesteps == 20
+    for (k, a), b in zip(model.policy.state_dict().items(), fresh.policy.state_dict().values(), strict=True):
+        assert torch.equal(a, b), k
+    sa, sb = model.critic.optimizer.state_dict(), fresh.critic.optimizer.state_dict()
+    assert all(torch.equal(sa["state"][i]["exp_avg"], sb["state"][i]["exp_avg"]) for i in sa["state"])
+    assert np.array_equal(model.replay_buffer.observations, fresh.replay_buffer.observations)
+    assert torch.equal(model.log_ent_coef.detach(), fresh.log_ent_coef.detach())
+    with pytest.raises(ValueError, match="other settings"):
+        state.load(fresh, tmp_path / "s", {"config": {"x": 2}, "budget": 5})
+    assert not list((tmp_path / "s").glob("*.pkl")) and not list((tmp_path / "s").glob("*.zip"))
+
+
+def test_the_train_residual_split_holds_out_whole_init_states():
+    from b2ff_gym.instances import load_instances
+    from b2ff_policy.rl.train import split_by_init_state
+
+    insts = load_instances("Object", "train")
+    fit, held = split_by_init_state(insts, 0.2, 0)
+    groups = lambda xs: {(i["task_id"], i["init_state_id"]) for i in xs}  # noqa: E731
+    assert not groups(fit) & groups(held) and len(fit) + len(held) == len(insts)
+    assert 0.1 < len(groups(held)) / len(groups(insts)) < 0.3 and split_by_init_state(insts, 0.2, 0)[1] == held
+
+
 def test_the_recover_ids_are_registered_for_every_suite_without_importing_the_method():
     import subprocess
     import sys
