@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from safetensors.numpy import load_file, save_file
 
 from b2ff_policy.policies import fingerprint, make_policy, source_hash
 from b2ff_policy.protocol import ActionChunk, Milestone, Observation
@@ -81,8 +82,6 @@ class Actor:
         return np.tanh(h @ w.T + b).astype(np.float32)
 
     def save(self, path: str | Path) -> Path:
-        from safetensors.numpy import save_file
-
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
         tensors = {}
@@ -94,8 +93,6 @@ class Actor:
 
     @classmethod
     def load(cls, path: str | Path) -> Actor:
-        from safetensors.numpy import load_file
-
         path = Path(path)
         if not (path / ACTOR_META).exists():
             raise FileNotFoundError(f"{path} has no {ACTOR_META}: not a residual checkpoint (b2ff train-residual)")

@@ -22,6 +22,7 @@ torch and env random streams restart, so it is not bit for bit an uninterrupted 
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 import time
@@ -33,8 +34,11 @@ from tqdm import tqdm
 
 from b2ff_gym.instances import load_instances
 from b2ff_policy.leaderboard.config import ENTRY_CACHE
-from b2ff_policy.policies import fingerprint
-from b2ff_policy.rl.residual import DEFAULT_SCALE
+from b2ff_policy.policies import fingerprint, make_policy
+from b2ff_policy.protocol import env_kwargs
+from b2ff_policy.rl import state as rl_state
+from b2ff_policy.rl.recover import RecoverEnv
+from b2ff_policy.rl.residual import DEFAULT_SCALE, actor_from_sb3
 
 # what the shipped Object selector labels cost to collect: sim steps executed by their label run
 # (benchmarks/data/labels/train_draws, Object: 70 instances, K = 2-4 draws; python benchmarks/rl_budget.py)
@@ -90,9 +94,6 @@ def split_by_init_state(insts: list[dict[str, Any]], holdout: float, seed: int) 
 
 def _env(cfg: ResidualTrainConfig, instances: list[dict[str, Any]], draws: tuple[int, ...]) -> Any:
     from b2ff_gym.env import B2FFLiberoEnv
-    from b2ff_policy.policies import make_policy
-    from b2ff_policy.protocol import env_kwargs
-    from b2ff_policy.rl.recover import RecoverEnv
 
     policy = make_policy(cfg.base, cfg.suite)
     kw = {"physics": cfg.physics, "task_cache": cfg.task_cache, **env_kwargs(policy)}
@@ -136,9 +137,6 @@ def train_residual(cfg: ResidualTrainConfig) -> Path:
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import DummyVecEnv
-
-    from b2ff_policy.rl import state as rl_state
-    from b2ff_policy.rl.residual import actor_from_sb3
 
     torch.set_num_threads(cfg.threads)
     budget = cfg.resolved_budget()
@@ -259,8 +257,6 @@ def _point(model: Any, counters: dict[str, Any], ev: dict[str, Any], base: float
 
 
 def _write_curve(root: Path, curve: list[dict[str, Any]]) -> None:
-    import csv
-
     import matplotlib
 
     matplotlib.use("Agg")
