@@ -71,6 +71,7 @@ class ResidualTrainConfig:
     entry_cache: str = ENTRY_CACHE  # the recovery-entry cache shared with boards and label runs
     task_cache: int = 10  # task models the env keeps (resets switch tasks often)
     threads: int = 2  # torch CPU threads
+    envs: int = 1  # training envs (> 1: stable-baselines3's SubprocVecEnv, a LIBERO env per process)
     out: Path = Path("runs/residual")  # <out>/<suite>/...
 
     def resolved_budget(self) -> int:
@@ -113,6 +114,17 @@ def _env(cfg: ResidualTrainConfig, instances: list[dict[str, Any]], draws: tuple
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class _EnvFactory:
+    """A picklable env maker for SubprocVecEnv."""
+
+    cfg: ResidualTrainConfig
+    instances: list[dict[str, Any]]
+
+    def __call__(self) -> Any:
+        return _env(self.cfg, self.instances, self.cfg.draws)
+
+
 def evaluate(env: Any, act: Any, instances: list[dict[str, Any]]) -> dict[str, Any]:
     """Success of ``act(obs) -> residual`` from each instance's entry (draw 0): rate, rows, sim steps run."""
     rows, steps = [], 0
@@ -136,7 +148,7 @@ def train_residual(cfg: ResidualTrainConfig) -> Path:
     import torch
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.vec_env import DummyVecEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     torch.set_num_threads(cfg.threads)
     budget = cfg.resolved_budget()
@@ -145,9 +157,11 @@ def train_residual(cfg: ResidualTrainConfig) -> Path:
     insts = [i for i in load_instances(cfg.suite, "train") if i.get("recoverable", True)]
     fit, held = split_by_init_state(insts, cfg.holdout, cfg.seed)
     held = held[: cfg.eval_instances]
-    train_env = _env(cfg, fit, cfg.draws)
     eval_env = _env(cfg, held, (0,))
-    vec = DummyVecEnv([lambda: train_env])
+    if cfg.envs > 1:  # each process draws from all fit instances, with its own seed (SB3 seeds env k with seed + k)
+        vec = SubprocVecEnv([_EnvFactory(cfg, fit) for _ in range(cfg.envs)], start_method="spawn")
+    else:
+        vec = DummyVecEnv([lambda: _env(cfg, fit, cfg.draws)])
     model = SAC(
         "MlpPolicy",
         vec,
@@ -207,7 +221,7 @@ def train_residual(cfg: ResidualTrainConfig) -> Path:
         curve.append(_point(model, counters, ev, base_rate))
     rl_state.save(model, root / "state", meta, counters, curve)
     _write_curve(root, curve)
-    base = train_env.policy
+    base = eval_env.policy
     actor = actor_from_sb3(
         model,
         {
@@ -215,7 +229,7 @@ def train_residual(cfg: ResidualTrainConfig) -> Path:
             "base_sha": fingerprint(base)["sha"],
             "suite": cfg.suite,
             "scale": cfg.residual_scale,
-            "obs_dim": int(train_env.observation_space.shape[0]),
+            "obs_dim": int(eval_env.observation_space.shape[0]),
             "algorithm": "SAC (stable-baselines3)",
             "train": meta["config"],
             "env_steps": int(model.num_timesteps),

@@ -124,6 +124,27 @@ def test_the_env_passes_gymnasium_and_sb3_checkers():
     sb3_check(_recover(), warn=True)
 
 
+def _fake_recover_env():
+    return _recover()
+
+
+def test_the_env_runs_in_sb3_subproc_vec_env():
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    vec = SubprocVecEnv([_fake_recover_env, _fake_recover_env], start_method="spawn")
+    try:
+        obs = vec.reset()
+        assert obs.shape == (2, _recover().observation_space.shape[0])
+        rows = []
+        for _ in range(30):  # past an episode's end: the vec env resets it and keeps the row in the info
+            obs, rewards, dones, infos = vec.step(np.zeros((2, 4), np.float32))
+            rows += [i["row"] for i, d in zip(infos, dones, strict=True) if d]
+            assert all("budget_sim_steps" in i for i in infos)
+        assert len(rows) >= 2 and {r["rule"] for r in rows} == {"residual"}
+    finally:
+        vec.close()
+
+
 def test_apply_residual_scales_xyz_and_gripper_and_leaves_a_zero_residual_alone():
     chunk = np.full((5, 7), -0.0, np.float32)
     assert apply_residual(chunk, np.zeros(4), 0.2) is chunk
