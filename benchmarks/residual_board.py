@@ -143,8 +143,35 @@ def main() -> None:
     args = ap.parse_args()
     rows = run(args)
     train = json.loads(args.train.read_text()) if args.train else None
-    text = table(rows, args.draws, train) + (f"\n\n{args.note}" if args.note else "")
+    text = table(rows, args.draws, train)
+    if args.train:
+        text += "\n\n" + curve_table(args.train.parent, args.publish)
+    text += f"\n\n{args.note}" if args.note else ""
     show("residual_rl", text, args.publish)
+
+
+def curve_table(run: Path, publish: bool) -> str:
+    """The learning curve (``curve.csv``) as a table; with ``publish`` its PNG is copied beside the results."""
+    import csv
+    import shutil
+
+    rows = list(csv.DictReader(open(run / "curve.csv")))
+    lines = [
+        "Learning curve (held-out train init states, draw 0, the deterministic actor; `curve.csv`):",
+        "",
+        "| env steps | sim steps | episodes | held-out success | base no-fix | wall (s) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        ok, base = 100 * float(r["heldout_success"]), 100 * float(r["base_no_fix"])
+        lines.append(
+            f"| {r['env_steps']} | {r['sim_steps']} | {r['episodes']} | {ok:.1f} | {base:.1f} | {r['wall_s']} |"
+        )
+    if publish:
+        dest = Path(__file__).resolve().parent / "results" / "residual_rl_curve.png"
+        shutil.copyfile(run / "curve.png", dest)
+        lines += ["", f"![learning curve]({dest.name})"]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
