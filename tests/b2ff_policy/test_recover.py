@@ -278,3 +278,12 @@ def test_real_object_recover_env_starts_at_the_harness_entry_and_a_zero_residual
     board = run_instance(board_env, pol, inst, dataclasses.replace(EvalConfig(rules=("no-fix",)), entry_cache=None))[0]
     for k in ("success", "sim_steps", "injected", "f", "modes"):
         assert row[k] == board[k], (k, row[k], board[k])
+    # the entry itself, bit for bit: read back from the cache by a new env, and run afresh by the harness
+    again = gym.make("B2FFLibero-Object-Recover-v0", entry_cache=str(tmp_path / "e")).unwrapped
+    obs2, info2 = again.reset(seed=0, options={"instance": inst["id"]})
+    assert np.array_equal(obs2, obs) and info2 == info
+    from b2ff_policy.harness import recovery_entry
+
+    fresh = recovery_entry(board_env, pol, inst, dataclasses.replace(EvalConfig(rules=("no-fix",)), entry_cache=None))
+    assert fresh is not None and fresh.info["episode_sim_steps"] == info["step"]
+    assert all(np.array_equal(fresh.obs[k], again._obs[k]) for k in fresh.obs)
