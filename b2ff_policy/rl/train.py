@@ -187,6 +187,7 @@ def train_residual(cfg: ResidualTrainConfig) -> Path:
         counters["eval_sim_steps"] += zero["sim_steps"]
         base_rate = zero["success"]
         curve.append(_point(model, counters, evaluate(eval_env, _actor_fn(model), held), base_rate))
+        _write_curve(root, curve)
     base_rate = curve[0]["base_no_fix"]
     t0 = time.perf_counter() - counters["wall_s"]
     bar = tqdm(total=budget, initial=counters["sim_steps"], desc="residual SAC", unit="sim step")
