@@ -83,7 +83,7 @@ def test_an_installed_package_adds_a_policy_through_the_entry_point_group(tmp_pa
     monkeypatch.syspath_prepend(str(tmp_path))
     p = make_policy("acme,tag=7", "Spatial")
     assert p.tag == ("Spatial", 7)
-    with pytest.raises(ValueError, match="known: reference, remote, openpi, image-example, acme"):
+    with pytest.raises(ValueError, match="known: reference, remote, openpi, image-example, residual, acme"):
         make_policy("acme2", "Spatial")
 
 
