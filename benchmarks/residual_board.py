@@ -39,11 +39,12 @@ from b2ff_policy.runs import row_key  # noqa: E402
 SUITE = "Object"
 
 
-def arms(checkpoint: str | None, seed: int) -> dict[str, tuple[str, tuple[str, ...]]]:
+def arms(checkpoint: str | None, seed: int, scale: float | None) -> dict[str, tuple[str, tuple[str, ...]]]:
+    at = "" if scale is None else f",scale={scale}"  # the random control at the learned residual's scale
     out = {
         "base": ("reference", ("no-fix", "b2ff")),
         "zero": ("residual,base=reference,kind=zero", ("no-fix",)),
-        "random": (f"residual,base=reference,kind=random,seed={seed}", ("no-fix",)),
+        "random": (f"residual,base=reference,kind=random,seed={seed}{at}", ("no-fix",)),
     }
     if checkpoint:
         out["learned"] = (f"residual,checkpoint={checkpoint}", ("no-fix",))
@@ -53,7 +54,7 @@ def arms(checkpoint: str | None, seed: int) -> dict[str, tuple[str, tuple[str, .
 def run(args: argparse.Namespace) -> dict[str, dict[tuple, dict]]:
     """Each arm's rows by (instance, rule, draw)."""
     rows = {}
-    for name, (spec, rules) in arms(args.checkpoint, args.seed).items():
+    for name, (spec, rules) in arms(args.checkpoint, args.seed, args.scale).items():
         out = args.out / name
         cfg = LeaderboardConfig(
             policy=spec,
@@ -135,6 +136,7 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=60, help="Object test instances (balanced over failure types)")
     ap.add_argument("--draws", type=int, default=3, help="K noise draws per instance")
     ap.add_argument("--seed", type=int, default=0, help="the random residual's seed")
+    ap.add_argument("--scale", type=float, default=None, help="the random residual's scale (default: 0.2)")
     ap.add_argument("--workers", type=int, default=2, help="leaderboard workers")
     ap.add_argument("--out", type=Path, default=Path("runs/residual_board"), help="one leaderboard dir per arm")
     ap.add_argument("--no-run", action="store_true", help="report the finished boards without running")
