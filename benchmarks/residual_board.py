@@ -170,7 +170,8 @@ def curve_table(run: Path, publish: bool) -> str:
             f"| {r['env_steps']} | {r['sim_steps']} | {r['episodes']} | {ok:.1f} | {base:.1f} | {r['wall_s']} |"
         )
     if publish:
-        dest = Path(__file__).resolve().parent / "results" / "residual_rl_curve.png"
+        tag = "" if run.parent.name == "residual" else f"_{run.parent.name}"  # one PNG per training run dir
+        dest = Path(__file__).resolve().parent / "results" / f"residual_rl_curve{tag}.png"
         shutil.copyfile(run / "curve.png", dest)
         lines += ["", f"![learning curve]({dest.name})"]
     return "\n".join(lines)
