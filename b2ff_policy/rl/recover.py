@@ -60,12 +60,14 @@ class RecoverEnv(gym.Env):
         physics: str = "exact",
         entry_cache: str | None = ENTRY_CACHE,
         draws: tuple[int, ...] = (0,),
+        task_cache: int = 2,
         instances: list[dict[str, Any]] | None = None,
         env: Any = None,
         policy: Any = None,
     ) -> None:
         """``instances``: the failure instances to draw from (default: the split's recoverable ones);
-        ``draws``: the noise draws a reset may start in (draw 0: noise-free); ``env`` / ``policy``: a ready
+        ``draws``: the noise draws a reset may start in (draw 0: noise-free); ``task_cache``: task models the new
+        env keeps (resets switch tasks often); ``env`` / ``policy``: a ready
         env and base policy instead of a new ``B2FFLiberoEnv`` and ``make_policy(base_policy, suite)`` (tests)."""
         if not residual_scale > 0:
             raise ValueError(f"residual_scale must be > 0, got {residual_scale}")
@@ -78,7 +80,7 @@ class RecoverEnv(gym.Env):
         if env is None:
             from b2ff_gym.env import B2FFLiberoEnv
 
-            env = B2FFLiberoEnv(suite, inject=True, physics=physics, task_cache=2, **env_kwargs(self.policy))
+            env = B2FFLiberoEnv(suite, inject=True, physics=physics, task_cache=task_cache, **env_kwargs(self.policy))
         self.env = env
         self.config = EvalConfig(rules=("no-fix",), entry_cache=entry_cache, physics=physics)
         pool = instances if instances is not None else load_instances(suite, split)

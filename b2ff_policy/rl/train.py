@@ -34,8 +34,7 @@ from tqdm import tqdm
 
 from b2ff_gym.instances import load_instances
 from b2ff_policy.leaderboard.config import ENTRY_CACHE
-from b2ff_policy.policies import fingerprint, make_policy
-from b2ff_policy.protocol import env_kwargs
+from b2ff_policy.policies import fingerprint
 from b2ff_policy.rl import state as rl_state
 from b2ff_policy.rl.recover import RecoverEnv
 from b2ff_policy.rl.residual import DEFAULT_SCALE, actor_from_sb3
@@ -94,10 +93,6 @@ def split_by_init_state(insts: list[dict[str, Any]], holdout: float, seed: int) 
 
 
 def _env(cfg: ResidualTrainConfig, instances: list[dict[str, Any]], draws: tuple[int, ...]) -> Any:
-    from b2ff_gym.env import B2FFLiberoEnv
-
-    policy = make_policy(cfg.base, cfg.suite)
-    kw = {"physics": cfg.physics, "task_cache": cfg.task_cache, **env_kwargs(policy)}
     return RecoverEnv(
         cfg.suite,
         base_policy=cfg.base,
@@ -108,9 +103,8 @@ def _env(cfg: ResidualTrainConfig, instances: list[dict[str, Any]], draws: tuple
         physics=cfg.physics,
         entry_cache=cfg.entry_cache,
         draws=draws,
+        task_cache=cfg.task_cache,
         instances=instances,
-        env=B2FFLiberoEnv(cfg.suite, inject=True, **kw),
-        policy=policy,
     )
 
 
@@ -181,12 +175,10 @@ def train_residual(cfg: ResidualTrainConfig) -> Path:
     if rl_state.exists(root / "state"):
         counters, curve = rl_state.load(model, root / "state", meta)
         print(f"resumed at {model.num_timesteps} env steps, {counters['sim_steps']} sim steps")
-    base_rate = None
-    if not curve:
+    if not curve:  # the base policy's no-fix on the held-out entries, then the untrained actor
         zero = evaluate(eval_env, lambda o: np.zeros(4, np.float32), held)
         counters["eval_sim_steps"] += zero["sim_steps"]
-        base_rate = zero["success"]
-        curve.append(_point(model, counters, evaluate(eval_env, _actor_fn(model), held), base_rate))
+        curve.append(_point(model, counters, evaluate(eval_env, _actor_fn(model), held), zero["success"]))
         _write_curve(root, curve)
     base_rate = curve[0]["base_no_fix"]
     t0 = time.perf_counter() - counters["wall_s"]
@@ -259,14 +251,14 @@ def _actor_fn(model: Any) -> Any:
     return lambda obs: model.predict(obs, deterministic=True)[0]
 
 
-def _point(model: Any, counters: dict[str, Any], ev: dict[str, Any], base: float | None) -> dict[str, Any]:
+def _point(model: Any, counters: dict[str, Any], ev: dict[str, Any], base: float) -> dict[str, Any]:
     return {
         "env_steps": int(model.num_timesteps),
         "sim_steps": int(counters["sim_steps"]),
         "episodes": int(counters["episodes"]),
         "heldout_success": ev["success"],
         "heldout_n": ev["n"],
-        "base_no_fix": ev["success"] if base is None else base,
+        "base_no_fix": base,
         "wall_s": round(float(counters["wall_s"]), 1),
     }
 
